@@ -1,0 +1,235 @@
+"""The SMPL-X forward pass (linear blend skinning) as a pure function.
+
+``forward(model, params)`` follows REFERENCE §3 step by step: hand PCA and mean pose, shape
+and expression blend shapes, joint regression, Rodrigues rotations and pose correctives, the
+rigid kinematic chain, skinning, vertex joints, static and dynamic face landmarks, and the
+translation. It is unbatched; batch with ``jax.vmap(forward, in_axes=(None, 0))``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._model import SMPLXModel
+from ._rotations import rodrigues
+
+__all__ = [
+    "SMPLXParams",
+    "SMPLXOutput",
+    "forward",
+    "full_pose",
+    "shaped_rest",
+    "rigid_transforms",
+    "skin",
+    "landmarks",
+    "dynamic_contour_rows",
+    "zero_params",
+]
+
+
+class SMPLXParams(eqx.Module):
+    """Parameters of one body. Any field left ``None`` means zeros.
+
+    ``body_pose`` is 63 axis-angle numbers (69 for SMPL); hand poses are PCA coefficients when
+    the model uses PCA, else 45 axis-angle numbers; ``transl`` is added last.
+    """
+
+    betas: Float[Array, " B"] | None = None
+    expression: Float[Array, " E"] | None = None
+    global_orient: Float[Array, " 3"] | None = None
+    body_pose: Float[Array, " P"] | None = None
+    left_hand_pose: Float[Array, " H"] | None = None
+    right_hand_pose: Float[Array, " H"] | None = None
+    jaw_pose: Float[Array, " 3"] | None = None
+    leye_pose: Float[Array, " 3"] | None = None
+    reye_pose: Float[Array, " 3"] | None = None
+    transl: Float[Array, " 3"] | None = None
+
+
+class SMPLXOutput(eqx.Module):
+    """Result of :func:`forward`: posed ``vertices``, output ``joints`` (model joints, 21
+    vertex joints, landmarks; REFERENCE §2 order) and the ``full_pose`` (mean pose included)."""
+
+    vertices: Float[Array, "V 3"]
+    joints: Float[Array, "N 3"]
+    full_pose: Float[Array, " P3"]
+
+
+def _field(x: Array | None, n: int, dtype: jnp.dtype, name: str) -> Array:
+    if x is None:
+        return jnp.zeros((n,), dtype)
+    x = jnp.asarray(x, dtype).reshape(-1)
+    if x.shape[0] != n:
+        raise ValueError(f"SMPLXParams.{name} has {x.shape[0]} values, expected {n}")
+    return x
+
+
+def zero_params(model: SMPLXModel) -> SMPLXParams:
+    """Explicit all-zero parameters of the right lengths for ``model``."""
+    dt = model.v_template.dtype
+    z = functools.partial(jnp.zeros, dtype=dt)
+    hands = model.hand_dim
+    smplx = model.kind == "smplx"
+    return SMPLXParams(
+        betas=z((model.num_betas,)),
+        expression=z((model.num_expression_coeffs,)) if smplx else None,
+        global_orient=z((3,)),
+        body_pose=z((3 * model.num_body_joints,)),
+        left_hand_pose=z((hands,)) if hands else None,
+        right_hand_pose=z((hands,)) if hands else None,
+        jaw_pose=z((3,)) if smplx else None,
+        leye_pose=z((3,)) if smplx else None,
+        reye_pose=z((3,)) if smplx else None,
+        transl=z((3,)),
+    )
+
+
+def full_pose(model: SMPLXModel, params: SMPLXParams) -> Float[Array, " P3"]:
+    """Step 1: the full axis-angle pose vector, hand PCA expanded and the mean pose added.
+
+    Order: global_orient, body_pose, (jaw, leye, reye for SMPL-X), left hand, right hand.
+    """
+    dt = model.v_template.dtype
+    parts = [
+        _field(params.global_orient, 3, dt, "global_orient"),
+        _field(params.body_pose, 3 * model.num_body_joints, dt, "body_pose"),
+    ]
+    if model.kind == "smplx":
+        parts += [
+            _field(params.jaw_pose, 3, dt, "jaw_pose"),
+            _field(params.leye_pose, 3, dt, "leye_pose"),
+            _field(params.reye_pose, 3, dt, "reye_pose"),
+        ]
+    if model.kind != "smpl":
+        for name, comps in (
+            ("left_hand_pose", model.left_hand_components),
+            ("right_hand_pose", model.right_hand_components),
+        ):
+            h = _field(getattr(params, name), model.hand_dim, dt, name)
+            parts.append(h @ comps if model.use_pca else h)
+    return jnp.concatenate(parts) + model.pose_mean
+
+
+def shaped_rest(
+    model: SMPLXModel, params: SMPLXParams
+) -> tuple[Float[Array, "V 3"], Float[Array, "J 3"]]:
+    """Steps 2–3: shaped rest vertices ``T + S·[β, ψ]`` and regressed rest joints."""
+    dt = model.v_template.dtype
+    coeffs = [_field(params.betas, model.num_betas, dt, "betas")]
+    if model.num_expression_coeffs:
+        coeffs.append(_field(params.expression, model.num_expression_coeffs, dt, "expression"))
+    c = jnp.concatenate(coeffs)
+    v_shaped = model.v_template + jnp.einsum("vks,s->vk", model.shapedirs, c)
+    return v_shaped, model.j_regressor @ v_shaped
+
+
+@functools.lru_cache(maxsize=64)
+def _levels(parents: tuple[int, ...]) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """Joints grouped by depth in the tree (static), so the chain is one matmul per level."""
+    depth = [0] * len(parents)
+    for j in range(1, len(parents)):
+        depth[j] = depth[parents[j]] + 1
+    out = []
+    for d in range(1, max(depth) + 1):
+        js = np.array([j for j in range(len(parents)) if depth[j] == d], dtype=np.int32)
+        out.append((js, np.array([parents[j] for j in js], dtype=np.int32)))
+    return tuple(out)
+
+
+def rigid_transforms(
+    rotations: Float[Array, "J 3 3"], rest_joints: Float[Array, "J 3"], parents: tuple[int, ...]
+) -> tuple[Float[Array, "J 3"], Float[Array, "J 3 4"]]:
+    """Step 5: the kinematic chain.
+
+    World transform of joint j: ``G_j = G_parent(j) · [R_j | J_j − J_parent(j)]``, evaluated one
+    tree level at a time (a statically unrolled loop over the ~11 levels of the SMPL-X tree).
+    Returns posed joints ``G_j[:3, 3]`` and the skinning transforms ``[R | t − R·J_rest]``
+    that map rest space to posed space.
+    """
+    par = np.array(parents[1:], dtype=np.int32)
+    rel = jnp.concatenate([rest_joints[:1], rest_joints[1:] - rest_joints[par]], axis=0)
+    rot = rotations
+    trans = rel
+    for js, ps in _levels(parents):
+        rot = rot.at[js].set(jnp.einsum("jab,jbc->jac", rot[ps], rotations[js]))
+        trans = trans.at[js].set(jnp.einsum("jab,jb->ja", rot[ps], rel[js]) + trans[ps])
+    skin_t = trans - jnp.einsum("jab,jb->ja", rot, rest_joints)
+    return trans, jnp.concatenate([rot, skin_t[:, :, None]], axis=-1)
+
+
+def skin(
+    weights: Float[Array, "V J"], transforms: Float[Array, "J 3 4"], points: Float[Array, "V 3"]
+) -> Float[Array, "V 3"]:
+    """Step 5: linear blend skinning ``v' = Σ_j w_vj (R_j v + t_j)``."""
+    t = (weights @ transforms.reshape(transforms.shape[0], 12)).reshape(-1, 3, 4)
+    return jnp.einsum("vab,vb->va", t[:, :, :3], points) + t[:, :, 3]
+
+
+def landmarks(
+    vertices: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    face_idx: Int[Array, " L"],
+    bary: Float[Array, "L 3"],
+) -> Float[Array, "L 3"]:
+    """Step 6: landmarks as barycentric combinations of the corners of their triangles."""
+    corners = vertices[faces[face_idx]]
+    return jnp.einsum("lcd,lc->ld", corners, bary)
+
+
+def dynamic_contour_rows(pose: Float[Array, " P3"]) -> Int[Array, ""]:
+    """Step 7: row of the 79×17 contour table for the head's yaw.
+
+    The rotations of the neck chain are multiplied (``R0·R3·R6·R9·R12``), the y angle is
+    ``atan2(−R20, sqrt(R00² + R10²))`` in degrees, negated, rounded half to even and capped at
+    +39; rows 0..39 hold 0..39 degrees, rows 40..78 hold −1..−39, row 78 everything below.
+    """
+    chain = (12, 9, 6, 3, 0)
+    rots = rodrigues(pose.reshape(-1, 3)[np.array(chain)])
+    rel = rots[0]
+    for k in range(1, len(chain)):
+        rel = rots[k] @ rel
+    sy = jnp.sqrt(rel[0, 0] ** 2 + rel[1, 0] ** 2)
+    yaw = jnp.arctan2(-rel[2, 0], sy)
+    deg = jnp.round(jnp.minimum(-yaw * 180.0 / np.pi, 39.0)).astype(jnp.int32)
+    neg = jnp.where(deg < -39, 78, 39 - deg)
+    return jnp.where(deg < 0, neg, deg)
+
+
+def forward(model: SMPLXModel, params: SMPLXParams) -> SMPLXOutput:
+    """SMPL-X forward pass, REFERENCE §3 steps 1–8, for one body.
+
+    Traced: every array of ``params`` and ``model``. Static: the counts and flags of ``model``
+    (betas, PCA components, contour, tree), so one compiled program serves all bodies of a
+    model. Pure: returns new arrays. Differentiable in every parameter; Rodrigues is exact
+    at zero rotation.
+    """
+    pose = full_pose(model, params)
+    v_shaped, rest_joints = shaped_rest(model, params)
+    rots = rodrigues(pose.reshape(-1, 3))
+    eye = jnp.eye(3, dtype=rots.dtype)
+    pose_feature = (rots[1:] - eye).reshape(-1)
+    v_posed = v_shaped + (pose_feature @ model.posedirs).reshape(-1, 3)
+    joints, transforms = rigid_transforms(rots, rest_joints, model.parents)
+    vertices = skin(model.lbs_weights, transforms, v_posed)
+
+    out = [joints, vertices[model.vertex_joint_ids]]
+    if model.kind == "smplx":
+        out.append(landmarks(vertices, model.faces, model.lmk_faces_idx, model.lmk_bary_coords))
+        if model.use_face_contour:
+            row = dynamic_contour_rows(pose)
+            out.append(
+                landmarks(
+                    vertices,
+                    model.faces,
+                    model.dynamic_lmk_faces_idx[row],
+                    model.dynamic_lmk_bary_coords[row],
+                )
+            )
+    all_joints = jnp.concatenate(out, axis=0)
+    t = _field(params.transl, 3, vertices.dtype, "transl")
+    return SMPLXOutput(vertices=vertices + t, joints=all_joints + t, full_pose=pose)
