@@ -1,0 +1,1 @@
+"""Benchmark programs of jsmplx (run as `python -m benchmarks`)."""

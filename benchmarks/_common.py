@@ -1,0 +1,67 @@
+"""Shared helpers of the benchmark scripts: environment record, timing, RESULTS.md."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import pathlib
+import platform
+import time
+from collections.abc import Callable
+from typing import Any
+
+RESULTS = pathlib.Path(__file__).resolve().parent / "RESULTS.md"
+
+
+def environment() -> dict[str, str]:
+    """Device, library versions and machine facts recorded with every result."""
+    import jax
+    import numpy as np
+
+    dev = jax.devices()[0]
+    info = {
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{jax.device_count()}",
+        "cpu_cores": str(os.cpu_count()),
+        "machine": platform.machine(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "numpy": np.__version__,
+    }
+    for mod in ("optimistix", "jaxopt"):
+        try:
+            info[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001
+            pass
+    return info
+
+
+def env_line() -> str:
+    return "; ".join(f"{k} {v}" for k, v in environment().items())
+
+
+def timeit(fn: Callable[[], Any], *, repeat: int = 5, min_time: float = 0.5) -> float:
+    """Best wall time in seconds of ``fn()`` (results blocked on), after one warm-up call."""
+    import jax
+
+    jax.block_until_ready(fn())
+    best = float("inf")
+    for _ in range(repeat):
+        n = 0
+        t0 = time.perf_counter()
+        while True:
+            jax.block_until_ready(fn())
+            n += 1
+            dt = time.perf_counter() - t0
+            if dt >= min_time:
+                break
+        best = min(best, dt / n)
+    return best
+
+
+def append_results(section: str, body: str, command: str) -> None:
+    """Append a dated section to ``benchmarks/RESULTS.md`` (never rewrites earlier ones)."""
+    if not RESULTS.exists():
+        RESULTS.write_text("# jsmplx benchmark results\n\nEach section is appended by the script named in it.\n")
+    with RESULTS.open("a") as f:
+        f.write(f"\n## {section}\n\nCommand: `{command}`  \nEnvironment: {env_line()}\n\n{body.rstrip()}\n")

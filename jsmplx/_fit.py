@@ -1,0 +1,423 @@
+"""The SMPLify-X fitting procedure, batched over persons and sharded over devices.
+
+For every person row: guess the camera depth from the torso (camera initialisation), solve the
+camera stage (translation and global orientation on the four torso keypoints), then the five
+annealing stages of REFERENCE §6, each one L-BFGS solve of :func:`jsmplx._objective.objective`.
+Rows are independent: the whole procedure is written for one row and ``jax.vmap``-ped; persons
+whose shoulders are close in 2D get a second row with the body turned by π about y, and the
+row with the lower final loss is kept (supplementary §3, orientation flip).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jaxtyping import Array, Float
+
+from . import collision as _collision
+from ._camera import estimate_depth
+from ._forward import forward
+from ._model import SMPLXModel
+from ._objective import (
+    BodyPrior,
+    FitProblem,
+    FitVariables,
+    FrameData,
+    StageWeights,
+    body_params,
+    camera_objective,
+    default_schedule,
+    make_problem,
+    objective,
+    stage,
+)
+from ._rotations import matrix_to_axis_angle, rodrigues
+from ._solver import DEFAULT_METHOD, minimize
+from ._subset import forward_joints
+
+__all__ = [
+    "FitOptions",
+    "FitResult",
+    "SelfCollision",
+    "self_collision",
+    "initial_orientations",
+    "fit_rows",
+    "fit",
+    "prepare_frames",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """Static settings of a fit (a change recompiles).
+
+    ``max_iters`` L-BFGS iterations per stage (30 in SMPLify-X), ``camera_iters`` for the camera
+    stage, ``method`` one of :data:`jsmplx._solver.METHODS`, ``history`` the L-BFGS memory,
+    ``rtol`` the relative-loss-change stop, ``flip_threshold`` the 2D shoulder distance (px)
+    under which the flipped orientation is also tried, ``use_collision`` enables the
+    self-collision term from stage ``collision_start`` on (set by :meth:`for_schedule`;
+    ``None`` means no stage evaluates the full mesh).
+    """
+
+    max_iters: int = 30
+    camera_iters: int = 30
+    method: str = DEFAULT_METHOD
+    history: int = 10
+    rtol: float = 1e-9
+    flip_threshold: float = 25.0
+    use_collision: bool = True
+    collision_start: int | None = None
+
+    def for_schedule(self, schedule: StageWeights) -> FitOptions:
+        """These options with ``collision_start`` set to the first stage of ``schedule`` whose
+        collision weight is non-zero (host-side; the split must be static)."""
+        coll = np.asarray(schedule.collision) > 0
+        start = int(np.argmax(coll)) if (self.use_collision and coll.any()) else None
+        return dataclasses.replace(self, collision_start=start)
+
+
+class SelfCollision(eqx.Module):
+    """The collision term's set-up: faces, face parts, part parents and capacities."""
+
+    faces: Array
+    face_parts: Array
+    part_parents: Array
+    max_collisions: int = eqx.field(static=True, default=1024)
+    sigma: float = eqx.field(static=True, default=1e-4)
+    penalize_outside: bool = eqx.field(static=True, default=True)
+
+    def penalty(self, vertices: Float[Array, "V 3"]) -> Float[Array, ""]:
+        """``E_C`` of the posed mesh: pairs detected without gradient, then eq. (1)–(4)."""
+        tris = vertices[self.faces]
+        pairs, _, _ = _collision.find_collisions(
+            jax.lax.stop_gradient(tris),
+            self.max_collisions,
+            faces=self.faces,
+            face_parts=self.face_parts,
+            part_parents=self.part_parents,
+        )
+        return _collision.penetration_penalty(tris, pairs, self.sigma, self.penalize_outside)
+
+
+def self_collision(
+    model: SMPLXModel,
+    *,
+    max_collisions: int = 1024,
+    sigma: float = 1e-4,
+    penalize_outside: bool = True,
+    segmentation: tuple[np.ndarray, np.ndarray] | None = None,
+) -> SelfCollision:
+    """Collision set-up of a model: face parts from the skinning weights (or a given
+    ``(segm, parents)`` segmentation), parents from the kinematic tree."""
+    if segmentation is None:
+        parts = _collision.face_parts_from_weights(
+            np.asarray(model.faces), np.asarray(model.lbs_weights)
+        )
+        parents = np.asarray(model.parents)
+    else:
+        parts, parents = segmentation
+    return SelfCollision(
+        faces=model.faces,
+        face_parts=jnp.asarray(parts, jnp.int32),
+        part_parents=jnp.asarray(parents, jnp.int32),
+        max_collisions=max_collisions,
+        sigma=sigma,
+        penalize_outside=penalize_outside,
+    )
+
+
+class FitResult(eqx.Module):
+    """Result of one row (batched along a leading axis by :func:`fit_rows`).
+
+    ``stage_losses[0]`` is the camera stage, ``[1:]`` the annealing stages; ``stage_start``
+    the loss at the start of each stage; ``terms`` the weighted terms at the end of each
+    annealing stage; ``loss`` the final objective value.
+    """
+
+    variables: FitVariables
+    body_pose: Float[Array, " 63"]
+    full_pose: Float[Array, " P"]
+    joints: Float[Array, "N 3"]
+    vertices: Float[Array, "V 3"]
+    stage_losses: Float[Array, " S1"]
+    stage_start: Float[Array, " S1"]
+    stage_steps: Array
+    terms: dict[str, Array]
+    loss: Float[Array, ""]
+    init_depth: Float[Array, ""]
+
+
+def _pi_about(axis: int) -> np.ndarray:
+    r = np.zeros(3)
+    r[axis] = np.pi
+    return r
+
+
+def initial_orientations(flip: bool) -> np.ndarray:
+    """Initial ``global_orient``: π about x (model y-up, facing +z → upright in the image,
+    whose y axis points down, facing the camera), and when ``flip`` that rotation followed by π
+    about the body's y axis (seen from behind)."""
+    base = np.asarray(rodrigues(jnp.asarray(_pi_about(0))))
+    if not flip:
+        return _pi_about(0)
+    rot = base @ np.asarray(rodrigues(jnp.asarray(_pi_about(1))))
+    return np.asarray(matrix_to_axis_angle(jnp.asarray(rot)))
+
+
+def _zeros_variables(problem: FitProblem, dtype: Any) -> FitVariables:
+    m = problem.model
+    z = lambda n: jnp.zeros((n,), dtype)  # noqa: E731
+    return FitVariables(
+        transl=z(3),
+        global_orient=z(3),
+        body=z(problem.prior.dim),
+        betas=z(m.num_betas),
+        expression=z(m.num_expression_coeffs),
+        jaw_pose=z(3),
+        leye_pose=z(3),
+        reye_pose=z(3),
+        left_hand_pose=z(m.hand_dim),
+        right_hand_pose=z(m.hand_dim),
+    )
+
+
+def _fit_one(
+    problem: FitProblem,
+    schedule: StageWeights,
+    data: FrameData,
+    orient0: Float[Array, " 3"],
+    opts: FitOptions,
+) -> FitResult:
+    dt = problem.model.v_template.dtype
+    v = _zeros_variables(problem, dt)
+    # camera initialisation: model joints in the mean pose, torso edges (REFERENCE §6)
+    params, _ = body_params(problem, v)
+    j_mean = forward_joints(problem.joints, params)[problem.joint_map[:25]]
+    depth = estimate_depth(j_mean, data.keypoints[:25], data.confidence[:25], data.focal_length)
+    data = eqx.tree_at(lambda d: d.init_depth, data, depth.astype(dt))
+    v = eqx.tree_at(
+        lambda t: (t.transl, t.global_orient),
+        v,
+        (jnp.stack([0.0, 0.0, depth]).astype(dt), orient0.astype(dt)),
+    )
+
+    # camera stage: translation and global orientation only
+    w0 = stage(schedule, 0)
+
+    def cam_fn(y, args):
+        t, go = y
+        vv = eqx.tree_at(lambda q: (q.transl, q.global_orient), v, (t, go))
+        return camera_objective(vv, data, w0, problem)
+
+    cam0, _ = cam_fn((v.transl, v.global_orient), None)
+    (t, go), cs = minimize(
+        cam_fn,
+        (v.transl, v.global_orient),
+        None,
+        method=opts.method,
+        max_steps=opts.camera_iters,
+        history=opts.history,
+        rtol=opts.rtol,
+    )
+    v = eqx.tree_at(lambda q: (q.transl, q.global_orient), v, (t, go))
+
+    def run_stages(v, weights, with_collision):
+        def body(v, w):
+            fn = lambda y, args: objective(y, data, w, problem, with_collision)  # noqa: E731
+            start, _ = fn(v, None)
+            y, st = minimize(
+                fn,
+                v,
+                None,
+                method=opts.method,
+                max_steps=opts.max_iters,
+                history=opts.history,
+                rtol=opts.rtol,
+            )
+            return y, (start, st.value, st.num_steps, st.aux)
+
+        return jax.lax.scan(body, v, weights)
+
+    n_stages = schedule.body.shape[0]
+    split = n_stages
+    if opts.use_collision and problem.collision is not None and opts.collision_start is not None:
+        split = min(opts.collision_start, n_stages)
+    outs = []
+    if split > 0:
+        v, o = run_stages(v, jax.tree_util.tree_map(lambda x: x[:split], schedule), False)
+        outs.append(o)
+    if split < n_stages:
+        v, o = run_stages(v, jax.tree_util.tree_map(lambda x: x[split:], schedule), True)
+        outs.append(o)
+    start, end, steps, terms = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *outs)
+
+    params, pose63 = body_params(problem, v)
+    out = forward(problem.model, params)
+    return FitResult(
+        variables=v,
+        body_pose=pose63,
+        full_pose=out.full_pose,
+        joints=out.joints,
+        vertices=out.vertices,
+        stage_losses=jnp.concatenate([cs.value[None], end]),
+        stage_start=jnp.concatenate([cam0[None], start]),
+        stage_steps=jnp.concatenate([cs.num_steps[None], steps]),
+        terms=terms,
+        loss=end[-1],
+        init_depth=depth,
+    )
+
+
+@eqx.filter_jit
+def fit_rows(
+    problem: FitProblem,
+    schedule: StageWeights,
+    data: FrameData,
+    orient0: Float[Array, "R 3"],
+    opts: FitOptions = FitOptions(),
+) -> FitResult:
+    """Fit a batch of rows: ``vmap`` of the per-row procedure (camera init, camera stage, the
+    stages of ``schedule``). ``data`` and ``orient0`` carry a leading row axis; ``problem`` and
+    ``schedule`` are shared. Traced: all arrays (the schedule too, so weight sweeps reuse the
+    program); static: ``opts``, the model's counts and the number of stages. Rows are
+    independent and frozen once converged, so the batched result equals per-row fits."""
+    return jax.vmap(_fit_one, in_axes=(None, None, 0, 0, None))(
+        problem, schedule, data, orient0, opts
+    )
+
+
+def prepare_frames(
+    targets: Float[np.ndarray, "R T 3"],
+    image_sizes: Float[np.ndarray, "R 2"],
+    focal_lengths: Float[np.ndarray, " R"] | float = 5000.0,
+    dtype: Any = np.float32,
+) -> tuple[FrameData, np.ndarray]:
+    """Host-side clean-up of keypoint targets ``(x, y, confidence)`` per row.
+
+    Non-finite values and negative confidences get confidence 0 (and position 0), so one bad
+    point cannot turn a row into NaN. Returns the :class:`FrameData` batch and a ``valid`` flag
+    per row (some keypoint with positive confidence).
+    """
+    t = np.array(targets, dtype=np.float64)
+    bad = ~np.isfinite(t).all(-1) | (t[..., 2] < 0)
+    t[bad] = 0.0
+    valid = (t[..., 2] > 0).any(-1)
+    sizes = np.asarray(image_sizes, np.float64).reshape(-1, 2)
+    r = t.shape[0]
+    f = np.broadcast_to(np.asarray(focal_lengths, np.float64), (r,))
+    data = FrameData(
+        keypoints=jnp.asarray(t[..., :2], dtype),
+        confidence=jnp.asarray(t[..., 2], dtype),
+        focal_length=jnp.asarray(f, dtype),
+        center=jnp.asarray(sizes / 2.0, dtype),
+        image_height=jnp.asarray(sizes[:, 1], dtype),
+        init_depth=jnp.zeros((r,), dtype),
+    )
+    return data, valid
+
+
+def _needs_flip(targets: np.ndarray, threshold: float) -> np.ndarray:
+    rs, ls = targets[:, 2], targets[:, 5]  # RShoulder, LShoulder
+    seen = (rs[:, 2] > 0) & (ls[:, 2] > 0)
+    dist = np.linalg.norm(rs[:, :2] - ls[:, :2], axis=-1)
+    return seen & (dist < threshold)
+
+
+def _shard(tree: Any, rows: int) -> Any:
+    n = jax.device_count()
+    if n <= 1 or rows % n:
+        return tree
+    mesh = Mesh(np.asarray(jax.devices()), ("batch",))
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    return jax.device_put(tree, sharding)
+
+
+def fit(
+    model: SMPLXModel,
+    targets: Float[np.ndarray, "P T 3"],
+    image_sizes: Float[np.ndarray, "P 2"],
+    *,
+    prior: BodyPrior,
+    focal_lengths: Sequence[float] | float = 5000.0,
+    schedule: StageWeights | None = None,
+    options: FitOptions = FitOptions(),
+    collision: SelfCollision | None = None,
+    batch_size: int | None = None,
+    problem: FitProblem | None = None,
+) -> dict[str, Any]:
+    """Fit SMPL-X to the keypoints of ``P`` persons (numpy in, numpy out; no files).
+
+    ``targets`` are the 118 / 135 SMPLify-X targets ``(x, y, confidence)`` per person
+    (:func:`jsmplx.openpose.keypoints_to_targets`), ``image_sizes`` ``(W, H)``. Rows are
+    grouped into batches of ``batch_size`` (padded, so one program serves every batch) and the
+    batch axis is sharded over all devices. Returns a dict of numpy arrays with a leading
+    person axis: the fitted variables, ``body_pose`` (63), ``full_pose``, ``joints``,
+    ``vertices``, ``stage_losses``, ``loss``, ``flipped`` and ``valid``.
+    """
+    targets = np.asarray(targets, np.float64)
+    p = targets.shape[0]
+    if problem is None:
+        if collision is None and options.use_collision:
+            collision = self_collision(model)
+        problem = make_problem(model, prior, collision=collision if options.use_collision else None)
+    if schedule is None:
+        schedule = default_schedule(model.v_template.dtype)
+    options = options.for_schedule(schedule)
+    dtype = np.dtype(model.v_template.dtype)
+    sizes = np.broadcast_to(np.asarray(image_sizes, np.float64), (p, 2))
+    focal = np.broadcast_to(np.asarray(focal_lengths, np.float64), (p,))
+    clean = np.where(np.isfinite(targets), targets, 0.0)
+    flip = _needs_flip(clean, options.flip_threshold)
+    rows = list(range(p)) + [i for i in range(p) if flip[i]]
+    orient = np.stack(
+        [initial_orientations(False)] * p + [initial_orientations(True)] * int(flip.sum())
+    ) if p else np.zeros((0, 3))
+    data, valid = prepare_frames(targets[rows], sizes[rows], focal[rows], dtype)
+    n = len(rows)
+    bs = batch_size or n
+    bs = max(1, bs)
+    chunks = []
+    for s in range(0, n, bs):
+        idx = np.arange(s, min(s + bs, n))
+        pad = np.concatenate([idx, np.full(bs - idx.size, idx[0])])
+        d = jax.tree_util.tree_map(lambda x, pad=pad: x[pad], data)
+        o = jnp.asarray(orient[pad], dtype)
+        d, o = _shard((d, o), bs)
+        res = fit_rows(problem, schedule, d, o, options)
+        chunks.append(jax.tree_util.tree_map(lambda x, k=idx.size: np.asarray(x)[:k], res))
+    res = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *chunks)
+    keep = np.arange(p)
+    loss = np.where(np.isfinite(res.loss), res.loss, np.inf)
+    flipped = np.zeros(p, bool)
+    for k, i in enumerate(rows[p:], start=p):
+        if loss[k] < loss[i]:
+            keep[i] = k
+            flipped[i] = True
+    pick = lambda x: x[keep]  # noqa: E731
+    out = {
+        f"var_{f.name}": pick(getattr(res.variables, f.name))
+        for f in dataclasses.fields(res.variables)
+    }
+    out.update(
+        body_pose=pick(res.body_pose),
+        full_pose=pick(res.full_pose),
+        joints=pick(res.joints),
+        vertices=pick(res.vertices),
+        stage_losses=pick(res.stage_losses),
+        stage_start=pick(res.stage_start),
+        stage_steps=pick(res.stage_steps),
+        terms={k: pick(v) for k, v in res.terms.items()},
+        loss=pick(res.loss),
+        init_depth=pick(res.init_depth),
+        flipped=flipped,
+        valid=valid[:p],
+    )
+    return out
+

@@ -1,0 +1,338 @@
+"""The SMPLify-X objective of one annealing stage, as a pure function of the fit variables.
+
+``E = E_J + λ_θ² E_θ + λ_α E_α + λ_h² E_h + λ_ψ² E_ψ + λ_β² E_β + E_jaw + λ_C E_C``
+(SMPLify-X Eq. (1) and supplementary §3; REFERENCE §6): the robust, confidence-weighted
+reprojection term, the body-pose prior (VPoser latent, GMM or L2), the bending prior on elbows
+and knees, L2 priors on hand PCA, expression and shape, the per-axis jaw prior and the
+self-collision penalty. Every weight of a stage is a leaf of :class:`StageWeights`, so a sweep
+over weights is a ``vmap``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from . import openpose, priors
+from . import vposer as _vposer
+from ._camera import CAMERA_INIT_TARGETS, project
+from ._forward import SMPLXParams, forward
+from ._model import SMPLXModel
+from ._subset import JointsModel, forward_joints, joints_model
+
+__all__ = [
+    "StageWeights",
+    "default_schedule",
+    "schedule_from_config",
+    "stage",
+    "FitVariables",
+    "FrameData",
+    "BodyPrior",
+    "FitProblem",
+    "make_problem",
+    "gmof",
+    "body_params",
+    "data_term",
+    "objective",
+    "camera_objective",
+]
+
+# The published 5-stage schedule (REFERENCE §6).
+_SCHEDULE = dict(
+    data=(1.0, 1.0, 1.0, 1.0, 1.0),
+    body=(404.0, 404.0, 57.4, 4.78, 4.78),
+    shape=(100.0, 50.0, 10.0, 5.0, 5.0),
+    expression=(100.0, 50.0, 10.0, 5.0, 5.0),
+    hand=(404.0, 404.0, 57.4, 4.78, 4.78),
+    jaw=((4040.0, 40400.0, 40400.0), (4040.0, 40400.0, 40400.0), (574.0, 5740.0, 5740.0),
+         (47.8, 478.0, 478.0), (47.8, 478.0, 478.0)),
+    hand_joints=(0.0, 0.0, 0.0, 0.1, 2.0),
+    face_joints=(0.0, 0.0, 0.0, 0.0, 2.0),
+    collision=(0.0, 0.0, 0.0, 0.01, 1.0),
+)  # fmt: skip
+
+
+class StageWeights(eqx.Module):
+    """The λ of one stage (scalars) or of a schedule (a leading stage axis on every leaf).
+
+    ``data`` multiplies the data weight ``1000 / H``; ``body``, ``shape``, ``expression`` and
+    ``hand`` enter their L2 priors squared; ``jaw`` (3 per-axis weights) enters inside the
+    square; ``hand_joints`` / ``face_joints`` scale the reprojection weights of hand and face
+    keypoints; ``collision`` is linear. The bending prior's weight is ``3.17 · body``.
+    """
+
+    data: Float[Array, "*S"]
+    body: Float[Array, "*S"]
+    shape: Float[Array, "*S"]
+    expression: Float[Array, "*S"]
+    hand: Float[Array, "*S"]
+    jaw: Float[Array, "*S 3"]
+    hand_joints: Float[Array, "*S"]
+    face_joints: Float[Array, "*S"]
+    collision: Float[Array, "*S"]
+
+
+def default_schedule(dtype: Any = jnp.float32) -> StageWeights:
+    """The five stages of SMPLify-X (REFERENCE §6), stacked along a leading axis."""
+    return StageWeights(**{k: jnp.asarray(v, dtype) for k, v in _SCHEDULE.items()})
+
+
+_CONFIG_KEYS = dict(
+    data="data_weights",
+    body="body_pose_prior_weights",
+    shape="shape_weights",
+    expression="expr_weights",
+    hand="hand_pose_prior_weights",
+    jaw="jaw_pose_prior_weights",
+    hand_joints="hand_joints_weights",
+    face_joints="face_joints_weights",
+    collision="coll_loss_weights",
+)
+
+
+def schedule_from_config(config: Any, dtype: Any = jnp.float32) -> StageWeights:
+    """Stage weights from a :class:`jsmplx.FitConfig` or a mapping with the reference's YAML
+    keys (``body_pose_prior_weights``, ``shape_weights``, …, ``coll_loss_weights``)."""
+    get = config.get if isinstance(config, Mapping) else lambda k: getattr(config, k)
+    values = {}
+    for field, key in _CONFIG_KEYS.items():
+        v = get(key)
+        if v is None:
+            v = _SCHEDULE[field]
+        values[field] = np.asarray(v, dtype=np.float64)
+    n = {len(v) for v in values.values()}
+    if len(n) != 1:
+        raise ValueError(f"stage weight lists have different lengths: {sorted(n)}")
+    return StageWeights(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
+
+
+def stage(schedule: StageWeights, i: int) -> StageWeights:
+    """Weights of stage ``i`` of a stacked schedule."""
+    return jax.tree_util.tree_map(lambda x: x[i], schedule)
+
+
+class FitVariables(eqx.Module):
+    """What a stage optimises: camera translation, global orientation, body pose (VPoser latent
+    or 63 axis-angle numbers), shape, expression, jaw, eyes and hand-pose PCA coefficients."""
+
+    transl: Float[Array, " 3"]
+    global_orient: Float[Array, " 3"]
+    body: Float[Array, " D"]
+    betas: Float[Array, " B"]
+    expression: Float[Array, " E"]
+    jaw_pose: Float[Array, " 3"]
+    leye_pose: Float[Array, " 3"]
+    reye_pose: Float[Array, " 3"]
+    left_hand_pose: Float[Array, " H"]
+    right_hand_pose: Float[Array, " H"]
+
+
+class FrameData(eqx.Module):
+    """Observations of one person: targets (``T`` = 118 / 135 pixel positions), confidences,
+    camera intrinsics, image height (for the data weight ``1000 / H``) and the depth guess."""
+
+    keypoints: Float[Array, "T 2"]
+    confidence: Float[Array, " T"]
+    focal_length: Float[Array, ""]
+    center: Float[Array, " 2"]
+    image_height: Float[Array, ""]
+    init_depth: Float[Array, ""]
+
+
+class BodyPrior(eqx.Module):
+    """The body-pose prior: ``kind`` is ``"vposer"`` (latent ``z``), ``"gmm"`` or ``"l2"``
+    (both on the 63-D axis-angle body pose)."""
+
+    kind: str = eqx.field(static=True)
+    vposer: _vposer.VPoserParams | None = None
+    gmm: priors.GMMPrior | None = None
+
+    @property
+    def dim(self) -> int:
+        return int(self.vposer.dec_fc1.weight.shape[-1]) if self.kind == "vposer" else 63
+
+
+class FitProblem(eqx.Module):
+    """Everything constant across the frames of a fit: the model (full and joints-only), the
+    body prior, the target→joint map, the base joint weights and the collision set-up."""
+
+    model: SMPLXModel
+    joints: JointsModel
+    prior: BodyPrior
+    joint_map: Int[Array, " T"]
+    base_weights: Float[Array, " T"]
+    is_hand: Bool[Array, " T"]
+    is_face: Bool[Array, " T"]
+    rho: float = eqx.field(static=True, default=100.0)
+    depth_weight: float = eqx.field(static=True, default=100.0)
+    collision: Any = None  # a jsmplx.collision.SelfCollision (or None)
+
+
+def make_problem(
+    model: SMPLXModel,
+    prior: BodyPrior,
+    *,
+    rho: float = 100.0,
+    depth_weight: float = 100.0,
+    ignore_targets: tuple[int, ...] = (1, 9, 12),
+    use_hands: bool = True,
+    use_face: bool = True,
+    collision: Any = None,
+) -> FitProblem:
+    """Assemble a :class:`FitProblem` (numpy, outside ``jit``): the OpenPose map of the model's
+    layout, zero base weight for Neck / hips (``ignore_targets``) and unmatched targets."""
+    jmap = openpose.model_joint_map(model.kind, model.use_face_contour)
+    n = jmap.shape[0]
+    base = np.ones(n)
+    base[list(ignore_targets)] = 0.0
+    base[jmap < 0] = 0.0
+    sl = openpose.target_slices(model.use_face_contour)
+    is_hand = np.zeros(n, bool)
+    is_hand[sl["left_hand"]] = is_hand[sl["right_hand"]] = True
+    is_face = np.zeros(n, bool)
+    is_face[sl["face"]] = True
+    if "contour" in sl:
+        is_face[sl["contour"]] = True
+    if not use_hands:
+        base[is_hand] = 0.0
+    if not use_face:
+        base[is_face] = 0.0
+    dt = model.v_template.dtype
+    return FitProblem(
+        model=model,
+        joints=joints_model(model),
+        prior=prior,
+        joint_map=jnp.asarray(np.maximum(jmap, 0), jnp.int32),
+        base_weights=jnp.asarray(base, dt),
+        is_hand=jnp.asarray(is_hand),
+        is_face=jnp.asarray(is_face),
+        rho=float(rho),
+        depth_weight=float(depth_weight),
+        collision=collision,
+    )
+
+
+def gmof(residual: Float[Array, "..."], rho: float) -> Float[Array, "..."]:
+    """Geman–McClure robustifier ``ρ² r² / (r² + ρ²)`` (SMPLify-X data term, ρ = 100 px)."""
+    r2 = residual * residual
+    return rho**2 * r2 / (r2 + rho**2)
+
+
+def body_pose_of(problem: FitProblem, body: Float[Array, " D"]) -> Float[Array, " 63"]:
+    """The 63-D axis-angle body pose: VPoser-decoded latent, or the variable itself."""
+    if problem.prior.kind == "vposer":
+        aa, _ = _vposer.decode(problem.prior.vposer, body)
+        return aa.reshape(63)
+    return body
+
+
+def body_params(problem: FitProblem, v: FitVariables) -> tuple[SMPLXParams, Array]:
+    """Model parameters of the fit variables (``transl`` = camera translation, R = I)."""
+    pose63 = body_pose_of(problem, v.body)
+    model = problem.model
+    pose = pose63 if model.kind != "smpl" else jnp.concatenate([pose63, jnp.zeros(6, pose63.dtype)])
+    smplx = model.kind == "smplx"
+    hands = model.kind != "smpl"
+    p = SMPLXParams(
+        betas=v.betas,
+        expression=v.expression if smplx else None,
+        global_orient=v.global_orient,
+        body_pose=pose,
+        left_hand_pose=v.left_hand_pose if hands else None,
+        right_hand_pose=v.right_hand_pose if hands else None,
+        jaw_pose=v.jaw_pose if smplx else None,
+        leye_pose=v.leye_pose if smplx else None,
+        reye_pose=v.reye_pose if smplx else None,
+        transl=v.transl,
+    )
+    return p, pose63
+
+
+def data_term(
+    problem: FitProblem,
+    joints: Float[Array, "N 3"],
+    data: FrameData,
+    w: StageWeights,
+) -> Float[Array, ""]:
+    """Reprojection term ``(data_w)² Σ_i (w_i c_i)² Σ_{x,y} GMoF(Π(J_i) − x_i)`` with
+    ``data_w = λ_data · 1000 / H`` and per-target weights: 1 for body keypoints (0 for Neck,
+    hips), ``hand_joints`` for hands, ``face_joints`` for the face."""
+    proj = project(joints[problem.joint_map], data.focal_length, data.center, jnp.zeros(3, joints.dtype))
+    jw = problem.base_weights * jnp.where(
+        problem.is_hand, w.hand_joints, jnp.where(problem.is_face, w.face_joints, 1.0)
+    )
+    wc = jw * data.confidence
+    robust = gmof(data.keypoints - proj, problem.rho)
+    dw = w.data * 1000.0 / data.image_height
+    return dw**2 * jnp.sum(wc[:, None] ** 2 * robust)
+
+
+def prior_terms(problem: FitProblem, v: FitVariables, pose63: Array, w: StageWeights) -> dict[str, Array]:
+    """The prior terms of the stage objective (REFERENCE §6), each already weighted."""
+    kind = problem.prior.kind
+    if kind == "vposer":
+        body = priors.vposer_latent_prior(v.body, w.body)
+    elif kind == "gmm":
+        body = priors.gmm_prior(problem.prior.gmm, pose63, w.body)
+    else:
+        body = priors.l2_prior(pose63, w.body)
+    return {
+        "body_pose": body,
+        "angle": priors.angle_prior(pose63, priors.ANGLE_PRIOR_SCALE * w.body),
+        "shape": priors.l2_prior(v.betas, w.shape),
+        "expression": priors.l2_prior(v.expression, w.expression),
+        "hands": priors.l2_prior(v.left_hand_pose, w.hand) + priors.l2_prior(v.right_hand_pose, w.hand),
+        "jaw": priors.jaw_prior(v.jaw_pose, w.jaw),
+    }
+
+
+def objective(
+    v: FitVariables,
+    data: FrameData,
+    w: StageWeights,
+    problem: FitProblem,
+    with_collision: bool = False,
+) -> tuple[Float[Array, ""], dict[str, Array]]:
+    """Stage objective (SMPLify-X Eq. (1)) and its weighted terms as aux.
+
+    Without collision only the joints are evaluated (the vertex-subset path of
+    :mod:`jsmplx._subset`); with collision the full mesh is posed and
+    ``λ_C · E_C`` of the collision module is added (detection carries no gradient). Static:
+    ``with_collision`` and everything static in ``problem``.
+    """
+    params, pose63 = body_params(problem, v)
+    terms = prior_terms(problem, v, pose63, w)
+    if with_collision and problem.collision is not None:
+        out = forward(problem.model, params)
+        joints = out.joints
+        terms["collision"] = w.collision * problem.collision.penalty(out.vertices)
+    else:
+        joints = forward_joints(problem.joints, params)
+        terms["collision"] = jnp.zeros((), joints.dtype)
+    terms["data"] = data_term(problem, joints, data, w)
+    total = sum(terms.values())
+    return total, terms
+
+
+def camera_objective(
+    v: FitVariables, data: FrameData, w: StageWeights, problem: FitProblem
+) -> tuple[Float[Array, ""], dict[str, Array]]:
+    """Camera stage: squared reprojection error of RHip, LHip, RShoulder, LShoulder times
+    ``(1000 / H)²`` plus ``depth_weight² (t_z − t_z,init)²`` (SMPLify-X camera initialisation).
+    Undetected targets (confidence 0) are left out."""
+    params, _ = body_params(problem, v)
+    joints = forward_joints(problem.joints, params)
+    idx = np.asarray(CAMERA_INIT_TARGETS)
+    jm = problem.joint_map[idx]
+    proj = project(joints[jm], data.focal_length, data.center, jnp.zeros(3, joints.dtype))
+    seen = (data.confidence[idx] > 0).astype(joints.dtype)
+    dw = 1000.0 / data.image_height
+    reproj = dw**2 * jnp.sum(seen[:, None] * (data.keypoints[idx] - proj) ** 2)
+    depth = problem.depth_weight**2 * (v.transl[2] - data.init_depth) ** 2
+    return reproj + depth, {"data": reproj, "depth": depth}
