@@ -1,0 +1,1013 @@
+"""The run driver: data folder → batches → fitting engine → rendered, written outputs.
+
+The pipeline owns everything around the optimisation: scanning and validating the inputs
+(:mod:`jsmplx._data`), fixed-size batching, the progress bar, rendering
+(:mod:`jsmplx._render`), atomic writing and resume (:mod:`jsmplx._write`), ``summary.json``,
+failure records, interrupts and exit codes. The optimisation itself sits behind the narrow
+:class:`FitEngine` protocol: ``engine.fit_batch(batch) -> [PersonResult, ...]``.
+
+Robustness contract: bad input never raises out of :func:`run_fit`; it becomes a
+:class:`~jsmplx._data.Failure` (printed as one line naming the file, listed in
+``summary.json``) and the other persons are fitted and written. An engine that raises on a
+batch fails only that batch's persons; a factory that raises (corrupt model or checkpoint) fails
+only the persons of that gender. Ctrl-C finishes the person being written, writes the summary
+and returns 130.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib
+import pathlib
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from ._config import FitConfig
+from ._data import Batch, Failure, PersonRow, ScanResult, make_batches, scan_data_folder
+from ._openpose_io import num_targets
+from ._write import (
+    MESH_CONVENTIONS,
+    mesh_vertices,
+    outputs_exist,
+    person_paths,
+    write_json,
+    write_person_result,
+    write_png,
+)
+
+__all__ = [
+    "PersonResult",
+    "FitEngine",
+    "EngineOptions",
+    "EngineFactory",
+    "DemoDataWriter",
+    "DEFAULT_ENGINE",
+    "DEFAULT_DEMO_DATA",
+    "RunOptions",
+    "RunSummary",
+    "load_callable",
+    "result_to_dict",
+    "run_fit",
+    "run_render",
+    "run_evaluate",
+    "procrustes_align",
+    "EXIT_OK",
+    "EXIT_NOTHING_FITTED",
+    "EXIT_USAGE",
+    "EXIT_INTERRUPTED",
+]
+
+EXIT_OK = 0
+"""At least one frame is fitted (in this run or an earlier one that this run resumed)."""
+EXIT_NOTHING_FITTED = 1
+"""No frame could be fitted."""
+EXIT_USAGE = 2
+"""Bad command line or configuration."""
+EXIT_INTERRUPTED = 130
+"""Interrupted (Ctrl-C); completed persons are intact."""
+
+DEFAULT_ENGINE = "jsmplx._engine:make_engine"
+"""``module:callable`` of the default :data:`EngineFactory` (the SMPLify-X engine)."""
+
+DEFAULT_DEMO_DATA = "jsmplx._demo:write_demo_frames"
+"""``module:callable`` of the default :class:`DemoDataWriter` used by ``jsmplx demo``."""
+
+
+# --------------------------------------------------------------------------------------------
+# The engine interface
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class PersonResult:
+    """The fit of one person, as returned by :meth:`FitEngine.fit_batch` (numpy or jax arrays).
+
+    Parameters (the reference's output keys, REFERENCE.md §8; shapes without batch axis):
+
+    * ``camera_rotation`` ``(3, 3)``, ``camera_translation`` ``(3,)``: the camera extrinsics;
+      a body-model point ``v`` is at ``R·v + t`` in the camera frame (x right, y down, z
+      forward; pixel ``u = f·X/Z + cx``, ``v = f·Y/Z + cy``).
+    * ``betas`` ``(num_betas,)``, ``expression`` ``(num_expression,)``.
+    * ``global_orient``, ``jaw_pose``, ``leye_pose``, ``reye_pose`` ``(3,)`` axis-angle.
+    * ``left_hand_pose``, ``right_hand_pose``: ``(num_pca_comps,)`` PCA coefficients (``(45,)``
+      axis-angle without PCA), as the reference stores them.
+    * ``body_pose`` ``(32,)``: the VPoser latent (what the reference stores under this key);
+      ``body_pose_aa`` ``(63,)`` its decoded axis-angle body pose (joints 1–21).
+    * ``full_pose`` ``(165,)``: global, body, jaw, eyes, hands (axis-angle, hand mean added as
+      the forward pass uses it).
+
+    Geometry (body-model frame, i.e. before the camera transform, metres):
+
+    * ``vertices`` ``(V, 3)``, ``faces`` ``(F, 3)`` int, ``joints_3d`` ``(J, 3)`` (the model's
+      output joints, 127 or 144).
+    * ``joints_2d`` ``(K, 2)`` or ``None``: the fitted joints projected to pixels, in the
+      target order of the batch's keypoints (K = 118/135), drawn on the overlay.
+
+    Camera intrinsics and bookkeeping:
+
+    * ``focal_length`` (px, fx = fy), ``camera_center`` ``(2,)`` px or ``None`` (image centre).
+    * ``loss``: final loss of each stage (floats, first to last).
+    * ``gender``: the body model used.
+    * ``failed`` / ``reason``: a fit that ran but must not be written (e.g. non-finite loss);
+      it becomes a ``fit`` failure with that reason. The pipeline also rejects non-finite
+      vertices or camera by itself.
+    * ``extras``: engine-specific named arrays/values added to the result files as they are
+      (e.g. ``{"orientation_flipped": True}``).
+    """
+
+    camera_rotation: Any
+    camera_translation: Any
+    betas: Any
+    global_orient: Any
+    body_pose: Any
+    left_hand_pose: Any
+    right_hand_pose: Any
+    jaw_pose: Any
+    leye_pose: Any
+    reye_pose: Any
+    expression: Any
+    body_pose_aa: Any
+    full_pose: Any
+    joints_3d: Any
+    vertices: Any
+    faces: Any
+    focal_length: float
+    loss: Sequence[float] = ()
+    gender: str = "neutral"
+    joints_2d: Any = None
+    camera_center: Any = None
+    failed: bool = False
+    reason: str = ""
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+@runtime_checkable
+class FitEngine(Protocol):
+    """What the pipeline needs from a fitter: one method.
+
+    ``fit_batch(batch)`` fits every slot of a :class:`~jsmplx._data.Batch` (fixed
+    ``batch.batch_size`` slots, all of ``batch.gender``; slots ``>= batch.n_valid`` are padding
+    that repeats a real slot) and returns one :class:`PersonResult` per **real** slot, in slot
+    order (``len == batch.n_valid``; returning all ``batch_size`` results is accepted too, the
+    padded ones are dropped).
+
+    The inputs are ``batch.keypoints`` ``(B, K, 3)`` float32 SMPLify-X targets (x, y px,
+    confidence; K = 118, or 135 with the face contour — order in
+    :func:`jsmplx._openpose_io.smplifyx_targets`), ``batch.image_size`` ``(B, 2)`` int ``(W,
+    H)`` and ``batch.valid`` ``(B,)``; ``batch.rows[i]`` gives file names for messages.
+
+    Errors: raising any ``Exception`` fails the persons of this batch (message = the
+    exception's text, so name the cause); the run goes on. A result with ``failed=True`` fails
+    one person. ``KeyboardInterrupt`` is left to propagate (the pipeline handles it).
+    Shapes being fixed, an engine can compile once for ``(B, K)`` and reuse the program.
+    """
+
+    def fit_batch(self, batch: Batch) -> Sequence[PersonResult]:
+        """Fit one batch; see the class docstring."""
+        ...
+
+
+@dataclass(frozen=True)
+class EngineOptions:
+    """Everything an :data:`EngineFactory` receives to build an engine for one gender.
+
+    ``model_folder`` / ``vposer_ckpt`` ``None`` mean the embedded procedural body and the demo
+    VPoser. ``num_targets`` is K (118 or 135) and ``batch_size`` is B of every batch the engine
+    will see; ``config`` carries the schedule (``config.use_face_contour`` agrees with K).
+    """
+
+    config: FitConfig
+    gender: str
+    model_folder: pathlib.Path | None
+    vposer_ckpt: pathlib.Path | None
+    num_targets: int
+    batch_size: int
+
+
+EngineFactory = Callable[[EngineOptions], FitEngine]
+"""Builds an engine for one gender. Called lazily, once per gender present in the data. Raise
+an exception with a one-line message naming the file for a missing / corrupt model or
+checkpoint (``"models/SMPLX_MALE.npz: shapedirs has shape (10, 3), expected (V, 3, n)"``);
+that gender's persons fail, the others are still fitted."""
+
+
+class DemoDataWriter(Protocol):
+    """Writes synthetic frames with ground truth for ``jsmplx demo``.
+
+    Called as ``writer(data_folder, n_frames, seed=..., focal_length=...)``; it must create
+    ``data_folder/images/<stem>.png``, ``data_folder/keypoints/<stem>_keypoints.json`` (OpenPose
+    layout) and ``data_folder/ground_truth/<stem>/<person:03d>.npz`` holding ``joints_3d``
+    ``(J, 3)`` and ``vertices`` ``(V, 3)`` of the true body (any frame: evaluation aligns by
+    a similarity Procrustes).
+    """
+
+    def __call__(
+        self, data_folder: pathlib.Path, n_frames: int, *, seed: int, focal_length: float
+    ) -> None:
+        """Write the frames; see the class docstring."""
+        ...
+
+
+def load_callable(spec: str) -> Callable[..., Any]:
+    """Import ``"package.module:name"`` and return the attribute. Raises ``ImportError`` with
+    a one-line message when the module or the attribute does not exist."""
+    mod_name, sep, attr = spec.partition(":")
+    if not sep or not mod_name or not attr:
+        raise ImportError(f"{spec!r} is not of the form 'module:callable'")
+    try:
+        mod = importlib.import_module(mod_name)
+    except ModuleNotFoundError as err:
+        if err.name and (mod_name == err.name or mod_name.startswith(err.name + ".")):
+            raise ImportError(
+                f"module {mod_name} not found (is it installed / written yet?)"
+            ) from None
+        raise
+    try:
+        obj = getattr(mod, attr)
+    except AttributeError:
+        raise ImportError(f"module {mod_name} has no attribute {attr}") from None
+    if not callable(obj):
+        raise ImportError(f"{spec} is not callable")
+    return obj
+
+
+# --------------------------------------------------------------------------------------------
+# Options, summary
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunOptions:
+    """Options of one ``jsmplx fit`` run besides the :class:`FitConfig`.
+
+    ``image_size`` is the ``(W, H)`` fallback for frames without a readable image;
+    ``mesh_convention`` one of :data:`jsmplx._write.MESH_CONVENTIONS`; ``save_vertices`` keeps
+    the vertices in the result files; ``render`` writes overlays and side views.
+    """
+
+    data_folder: pathlib.Path
+    output_folder: pathlib.Path
+    model_folder: pathlib.Path | None = None
+    vposer_ckpt: pathlib.Path | None = None
+    gender: str = "neutral"
+    gender_label: str = "none"
+    image_size: tuple[int, int] | None = None
+    max_persons: int | None = None
+    overwrite: bool = False
+    mesh_convention: str = "camera"
+    write_ply: bool = True
+    save_vertices: bool = True
+    render: bool = True
+    progress: bool = True
+    img_folder: str = "images"
+    keyp_folder: str = "keypoints"
+
+
+@dataclass
+class RunSummary:
+    """Outcome of :func:`run_fit`; :meth:`to_json` is what goes to ``summary.json``."""
+
+    status: str = "running"
+    exit_code: int = EXIT_OK
+    frames_total: int = 0
+    frames_fitted: int = 0
+    frames_skipped_existing: int = 0
+    frames_failed: int = 0
+    persons_total: int = 0
+    persons_fitted: int = 0
+    persons_skipped_existing: int = 0
+    persons_failed: int = 0
+    failures: list[Failure] = field(default_factory=list)
+    skipped: list[dict[str, Any]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    timing: dict[str, float] = field(default_factory=dict)
+    fitted: list[dict[str, Any]] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (the content of ``summary.json``)."""
+        return {
+            "status": self.status,
+            "exit_code": self.exit_code,
+            "frames": {
+                "total": self.frames_total,
+                "fitted": self.frames_fitted,
+                "skipped_existing": self.frames_skipped_existing,
+                "failed": self.frames_failed,
+            },
+            "persons": {
+                "total": self.persons_total,
+                "fitted": self.persons_fitted,
+                "skipped_existing": self.persons_skipped_existing,
+                "failed": self.persons_failed,
+            },
+            "failures": [f.to_json() for f in self.failures],
+            "skipped": self.skipped,
+            "warnings": self.warnings,
+            "timing": self.timing,
+            "fitted": self.fitted,
+            **self.extra,
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------
+
+
+class _Log:
+    """One-line messages to stderr that do not break the progress bar."""
+
+    def __init__(self, quiet: bool = False) -> None:
+        self.quiet = quiet
+
+    def __call__(self, msg: str) -> None:
+        if self.quiet:
+            return
+        try:
+            from tqdm import tqdm
+
+            tqdm.write(f"jsmplx: {msg}", file=sys.stderr)
+        except Exception:  # pragma: no cover - tqdm missing or broken stream
+            print(f"jsmplx: {msg}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _defer_interrupt() -> Iterator[None]:
+    """Hold SIGINT during the block (main thread only) and re-raise it after, so the person
+    being written is finished before the run stops."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    hit: list[bool] = []
+    try:
+        old = signal.signal(signal.SIGINT, lambda *_: hit.append(True))
+    except (ValueError, OSError):  # pragma: no cover - no signal support here
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+    if hit:
+        raise KeyboardInterrupt
+
+
+def _one_line(err: BaseException, limit: int = 300, with_type: bool = True) -> str:
+    """``"Type: first line of the message"``, at most ``limit`` characters (JAX and numpy
+    errors span many lines; messages and summary entries are one line)."""
+    text = next((ln.strip() for ln in str(err).splitlines() if ln.strip()), "")
+    if with_type or not text:
+        text = f"{type(err).__name__}: {text}" if text else type(err).__name__
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _np(x: Any, dtype: Any = np.float32) -> np.ndarray:
+    return np.asarray(x, dtype=dtype)
+
+
+def result_to_dict(
+    result: PersonResult, row: PersonRow, options: RunOptions | None = None
+) -> dict[str, Any]:
+    """The content of ``<person>.pkl`` / ``.npz``: plain numpy arrays, floats and strings.
+
+    The reference's keys keep its shapes, with a leading batch axis of 1 (``betas`` ``(1,
+    10)``, ``camera_rotation`` ``(1, 3, 3)``, ``body_pose`` ``(1, 32)`` latent …), so scripts
+    written for its pkl files work unchanged; ``body_pose_aa`` ``(1, 63)`` and ``full_pose``
+    ``(1, 165)`` follow the same rule. Geometry has no batch axis: ``joints_3d`` ``(J, 3)``
+    and ``vertices`` ``(V, 3)`` in the body-model frame, ``joints_3d_camera`` in the camera
+    frame, ``joints_2d`` ``(K, 2)`` projected, ``keypoints_2d`` ``(K, 3)`` the targets.
+    """
+    save_vertices = True if options is None else options.save_vertices
+    conv = "camera" if options is None else options.mesh_convention
+    rot = _np(result.camera_rotation).reshape(3, 3)
+    t = _np(result.camera_translation).reshape(3)
+    d: dict[str, Any] = {
+        "camera_rotation": rot[None],
+        "camera_translation": t[None],
+    }
+    for key in (
+        "betas",
+        "global_orient",
+        "left_hand_pose",
+        "right_hand_pose",
+        "jaw_pose",
+        "leye_pose",
+        "reye_pose",
+        "expression",
+        "body_pose",
+        "body_pose_aa",
+        "full_pose",
+    ):
+        d[key] = _np(getattr(result, key)).reshape(1, -1)
+    joints = _np(result.joints_3d).reshape(-1, 3)
+    d["joints_3d"] = joints
+    d["joints_3d_camera"] = (joints @ rot.T + t).astype(np.float32)
+    if save_vertices:
+        d["vertices"] = _np(result.vertices).reshape(-1, 3)
+    if result.joints_2d is not None:
+        d["joints_2d"] = _np(result.joints_2d).reshape(-1, 2)
+    d["keypoints_2d"] = _np(row.keypoints)
+    w, h = row.image_size
+    center = (
+        np.asarray([w / 2.0, h / 2.0])
+        if result.camera_center is None
+        else np.asarray(result.camera_center, np.float64).reshape(2)
+    )
+    d["focal_length"] = float(np.asarray(result.focal_length).reshape(-1)[0])
+    d["camera_center"] = center.astype(np.float32)
+    d["image_size"] = np.asarray([w, h], np.int32)
+    d["loss"] = [float(x) for x in result.loss]
+    d["final_loss"] = float(result.loss[-1]) if len(result.loss) else float("nan")
+    d["gender"] = str(result.gender)
+    d["image"] = row.frame
+    d["person"] = int(row.person)
+    d["keypoints_path"] = str(row.keypoint_path)
+    d["image_path"] = "" if row.image_path is None else str(row.image_path)
+    d["mesh_convention"] = conv
+    for k, v in result.extras.items():
+        if k not in d:
+            d[k] = v
+    return d
+
+
+def _check_result(result: Any) -> str | None:
+    """A reason why ``result`` must not be written, or ``None``."""
+    if not isinstance(result, PersonResult):
+        return f"engine returned a {type(result).__name__}, expected PersonResult"
+    if result.failed:
+        return result.reason or "fit failed"
+    try:
+        v = np.asarray(result.vertices, np.float64)
+        f = np.asarray(result.faces)
+        cam = np.concatenate(
+            [
+                np.asarray(result.camera_rotation, np.float64).reshape(-1),
+                np.asarray(result.camera_translation, np.float64).reshape(-1),
+            ]
+        )
+    except Exception as err:  # noqa: BLE001 - anything unconvertible is a bad result
+        return f"result arrays are unusable ({_one_line(err)})"
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        return f"vertices {v.shape} / faces {f.shape} are not (V, 3) / (F, 3)"
+    if not np.isfinite(v).all():
+        return "non-finite vertices"
+    if not np.isfinite(cam).all() or cam.size != 12:
+        return "non-finite or malformed camera"
+    loss = np.asarray(list(result.loss), np.float64)
+    if loss.size and not np.isfinite(loss[-1]):
+        return "non-finite final loss"
+    return None
+
+
+class _ImageCache:
+    """The last loaded image (persons of one frame are consecutive)."""
+
+    def __init__(self) -> None:
+        self.key: pathlib.Path | None = None
+        self.image: np.ndarray | None = None
+
+    def get(self, path: pathlib.Path) -> np.ndarray:
+        if self.key != path or self.image is None:
+            from ._render import load_image
+
+            self.image = load_image(path)
+            self.key = path
+        return self.image
+
+
+def _render_person(
+    vertices_cam: np.ndarray,
+    faces: np.ndarray,
+    focal: float,
+    center: np.ndarray,
+    size: tuple[int, int],
+    image: np.ndarray | None,
+    keypoints: np.ndarray | None,
+    fitted_2d: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    from ._render import render_overlay, render_side_view
+
+    if image is not None and (image.shape[1], image.shape[0]) != tuple(size):
+        image = None  # the image changed size since the scan; keep the fit's frame
+    overlay = render_overlay(
+        image,
+        vertices_cam,
+        faces,
+        focal,
+        center,
+        size=size,
+        keypoints=keypoints,
+        fitted_2d=fitted_2d,
+    )
+    side = render_side_view(vertices_cam, faces, focal, center, size)
+    return overlay, side
+
+
+# --------------------------------------------------------------------------------------------
+# fit
+# --------------------------------------------------------------------------------------------
+
+
+def run_fit(
+    options: RunOptions,
+    config: FitConfig,
+    engine_factory: EngineFactory,
+    *,
+    quiet: bool = False,
+) -> RunSummary:
+    """Fit every person of ``options.data_folder`` and write all outputs; never raises for
+    bad input (see the module docstring). ``summary.json`` is written at the end, also after
+    an interrupt. The exit code to return is ``summary.exit_code``.
+    """
+    log = _Log(quiet)
+    t_start = time.perf_counter()
+    out = pathlib.Path(options.output_folder)
+    summary = RunSummary()
+    timing = {"scan_s": 0.0, "engine_init_s": 0.0, "fit_s": 0.0, "render_s": 0.0, "write_s": 0.0}
+    summary.timing = timing
+    summary.extra = {
+        "data_folder": str(options.data_folder),
+        "output_folder": str(out),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "config": config.to_dict(),
+        "options": {
+            k: (str(v) if isinstance(v, pathlib.Path) else v)
+            for k, v in dataclasses.asdict(options).items()
+        },
+    }
+    if options.mesh_convention not in MESH_CONVENTIONS:
+        raise ValueError(f"unknown mesh convention {options.mesh_convention!r}")
+    frame_failed: set[str] = set()
+    frame_fitted: set[str] = set()
+    progress = None
+    try:
+        t0 = time.perf_counter()
+        scan: ScanResult = scan_data_folder(
+            options.data_folder,
+            image_size_fallback=options.image_size,
+            use_face_contour=config.use_face_contour,
+            gender=options.gender,
+            gender_label=options.gender_label,
+            max_persons=options.max_persons,
+            img_folder=options.img_folder,
+            keyp_folder=options.keyp_folder,
+        )
+        timing["scan_s"] = time.perf_counter() - t0
+        summary.frames_total = len(scan.frames)
+        summary.skipped = list(scan.skipped)
+        summary.warnings = list(scan.warnings)
+        for w in scan.warnings:
+            log(f"warning: {w}")
+
+        def fail(f: Failure) -> None:
+            summary.failures.append(f)
+            if f.frame is not None:
+                frame_failed.add(f.frame)
+            log(f.message())
+
+        for f in scan.failures:
+            fail(f)
+        todo: list[PersonRow] = []
+        done_before: set[tuple[str, int]] = set()
+        for r in scan.rows:
+            if not options.overwrite and outputs_exist(out, r.frame, r.person):
+                done_before.add((r.frame, r.person))
+            else:
+                todo.append(r)
+        summary.persons_total = len(scan.rows) + sum(
+            1 for f in scan.failures if f.person is not None
+        )
+        summary.persons_skipped_existing = len(done_before)
+        frames_with_rows = {r.frame for r in scan.rows}
+        frames_todo = sorted({r.frame for r in todo})
+        summary.frames_skipped_existing = len(frames_with_rows - set(frames_todo))
+        if done_before:
+            log(f"resuming: {len(done_before)} persons already done (--overwrite to redo)")
+        left = {fr: 0 for fr in frames_todo}
+        for r in todo:
+            left[r.frame] += 1
+        out.mkdir(parents=True, exist_ok=True)
+        batches = make_batches(todo, config.batch_size)
+        summary.extra["batches"] = {"count": len(batches), "batch_size": config.batch_size}
+
+        from tqdm import tqdm
+
+        progress = tqdm(
+            total=len(frames_todo),
+            unit="frame",
+            desc="jsmplx fit",
+            disable=not options.progress or quiet,
+            file=sys.stderr,
+            dynamic_ncols=True,
+            smoothing=0.1,
+        )
+        engines: dict[str, FitEngine] = {}
+        dead: dict[str, str] = {}
+        images = _ImageCache()
+        k = num_targets(config.use_face_contour)
+
+        def person_done(row: PersonRow) -> None:
+            left[row.frame] -= 1
+            if left[row.frame] == 0 and progress is not None:
+                progress.update(1)
+                fitted = summary.persons_fitted
+                el = max(time.perf_counter() - t_start, 1e-9)
+                progress.set_postfix(
+                    persons=fitted,
+                    failed=len(summary.failures),
+                    persons_s=f"{fitted / el:.2f}",
+                    refresh=False,
+                )
+
+        for batch in batches:
+            g = batch.gender
+            if g not in engines and g not in dead:
+                t0 = time.perf_counter()
+                try:
+                    eng = engine_factory(
+                        EngineOptions(
+                            config=config,
+                            gender=g,
+                            model_folder=options.model_folder,
+                            vposer_ckpt=options.vposer_ckpt,
+                            num_targets=k,
+                            batch_size=config.batch_size,
+                        )
+                    )
+                    if not callable(getattr(eng, "fit_batch", None)):
+                        raise TypeError(
+                            f"engine factory returned {type(eng).__name__} without fit_batch"
+                        )
+                    engines[g] = eng
+                except Exception as err:  # noqa: BLE001 - any model/checkpoint problem
+                    dead[g] = _one_line(err, with_type=False)
+                    src = str(options.model_folder or "embedded body model")
+                    fail(Failure(src, f"cannot build the {g} fitting engine: {dead[g]}", "model"))
+                timing["engine_init_s"] += time.perf_counter() - t0
+            if g in dead:
+                for row in batch.rows:
+                    summary.failures.append(
+                        Failure(
+                            str(row.keypoint_path),
+                            f"not fitted: the {g} model could not be loaded",
+                            "model",
+                            frame=row.frame,
+                            person=row.person,
+                        )
+                    )
+                    frame_failed.add(row.frame)
+                    person_done(row)
+                continue
+            t0 = time.perf_counter()
+            try:
+                results = list(engines[g].fit_batch(batch))
+                if len(results) not in (batch.n_valid, batch.batch_size):
+                    raise RuntimeError(
+                        f"engine returned {len(results)} results for {batch.n_valid} persons"
+                    )
+            except Exception as err:  # noqa: BLE001 - an engine bug fails only this batch
+                timing["fit_s"] += time.perf_counter() - t0
+                reason = f"fitting failed: {_one_line(err)}"
+                for row in batch.rows:
+                    fail(
+                        Failure(
+                            str(row.keypoint_path),
+                            reason,
+                            "engine",
+                            frame=row.frame,
+                            person=row.person,
+                        )
+                    )
+                    person_done(row)
+                continue
+            timing["fit_s"] += time.perf_counter() - t0
+            for row, res in zip(batch.rows, results[: batch.n_valid], strict=True):
+                bad = _check_result(res)
+                if bad is not None:
+                    fail(
+                        Failure(
+                            str(row.keypoint_path),
+                            f"fit rejected: {bad}",
+                            "fit",
+                            frame=row.frame,
+                            person=row.person,
+                        )
+                    )
+                    person_done(row)
+                    continue
+                with _defer_interrupt():  # Ctrl-C lands after this person is complete
+                    if _write_one(options, row, res, out, images, timing, fail, log):
+                        summary.persons_fitted += 1
+                        frame_fitted.add(row.frame)
+                        summary.fitted.append(
+                            {
+                                "frame": row.frame,
+                                "person": row.person,
+                                "final_loss": float(res.loss[-1]) if len(res.loss) else None,
+                            }
+                        )
+                    person_done(row)
+        summary.status = "complete"
+    except KeyboardInterrupt:
+        summary.status = "interrupted"
+        log("interrupted: completed persons are kept; run again to resume")
+    except BaseException as err:
+        summary.status = "error"
+        summary.extra["error"] = f"{type(err).__name__}: {err}"
+        raise
+    finally:
+        if progress is not None:
+            progress.close()
+        _finish(summary, options, frame_fitted, frame_failed, t_start, log)
+    return summary
+
+
+def _write_one(
+    options: RunOptions,
+    row: PersonRow,
+    res: PersonResult,
+    out: pathlib.Path,
+    images: _ImageCache,
+    timing: dict[str, float],
+    fail: Callable[[Failure], None],
+    log: Callable[[str], None],
+) -> bool:
+    """Render and write one person; any error becomes a failure (returns ``False``)."""
+    try:
+        d = result_to_dict(res, row, options)
+        faces = np.asarray(res.faces, np.int64)
+        v_model = np.asarray(res.vertices, np.float64)
+        v_cam = mesh_vertices(v_model, d["camera_rotation"][0], d["camera_translation"][0])
+        v_out = (
+            v_cam
+            if options.mesh_convention == "camera"
+            else mesh_vertices(
+                v_model,
+                d["camera_rotation"][0],
+                d["camera_translation"][0],
+                options.mesh_convention,
+            )
+        )
+        overlay = side = None
+        if options.render:
+            t0 = time.perf_counter()
+            image = None
+            if row.image_path is not None:
+                try:
+                    image = images.get(row.image_path)
+                except Exception as err:  # noqa: BLE001 - unreadable now: grey background
+                    log(
+                        f"warning: {row.image_path}: cannot load the image for the overlay "
+                        f"({_one_line(err)}); grey background"
+                    )
+            overlay, side = _render_person(
+                v_cam,
+                faces,
+                d["focal_length"],
+                d["camera_center"],
+                row.image_size,
+                image,
+                row.keypoints,
+                d.get("joints_2d"),
+            )
+            timing["render_s"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        write_person_result(
+            out, row.frame, row.person, d, v_out, faces, overlay, side, write_ply=options.write_ply
+        )
+        timing["write_s"] += time.perf_counter() - t0
+        return True
+    except KeyboardInterrupt:
+        raise
+    except Exception as err:  # noqa: BLE001 - a write/render problem fails one person
+        fail(
+            Failure(
+                str(person_paths(out, row.frame, row.person)["pkl"].parent),
+                f"cannot write outputs of person {row.person}: {_one_line(err)}",
+                "write",
+                frame=row.frame,
+                person=row.person,
+            )
+        )
+        return False
+
+
+def _finish(
+    summary: RunSummary,
+    options: RunOptions,
+    frame_fitted: set[str],
+    frame_failed: set[str],
+    t_start: float,
+    log: Callable[[str], None],
+) -> None:
+    """Counts, exit code, timing; write ``summary.json`` and print the last line."""
+    summary.frames_fitted = len(frame_fitted)
+    summary.frames_failed = len(frame_failed - frame_fitted)
+    summary.persons_failed = len(
+        {(f.frame, f.person) for f in summary.failures if f.person is not None}
+    )
+    total = time.perf_counter() - t_start
+    summary.timing["total_s"] = total
+    summary.timing["frames_per_s"] = summary.frames_fitted / total if total > 0 else 0.0
+    summary.timing["persons_per_s"] = summary.persons_fitted / total if total > 0 else 0.0
+    summary.extra["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    if summary.status == "interrupted":
+        summary.exit_code = EXIT_INTERRUPTED
+    elif summary.persons_fitted > 0 or summary.persons_skipped_existing > 0:
+        summary.exit_code = EXIT_OK
+    else:
+        summary.exit_code = EXIT_NOTHING_FITTED
+    out = pathlib.Path(options.output_folder)
+    try:
+        write_json(out / "summary.json", summary.to_json())
+    except Exception as err:  # noqa: BLE001 - a summary problem must not hide the results
+        log(f"{out / 'summary.json'}: cannot write the summary ({_one_line(err)})")
+    log(
+        f"{summary.status}: {summary.persons_fitted} persons in {summary.frames_fitted} frames "
+        f"fitted, {summary.persons_skipped_existing} already done, "
+        f"{len(summary.failures)} failures; {total:.1f} s "
+        f"({summary.timing['frames_per_s']:.2f} frames/s); summary: {out / 'summary.json'}"
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# render (re-render overlays from saved results)
+# --------------------------------------------------------------------------------------------
+
+
+def _camera_vertices_from_files(
+    npz: dict[str, np.ndarray], obj_path: pathlib.Path
+) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame vertices and faces of a saved person (vertices from the npz if saved,
+    else from the mesh file, whose convention is undone)."""
+    import trimesh
+
+    mesh = trimesh.load(obj_path, process=False, force="mesh")
+    faces = np.asarray(mesh.faces, np.int64)
+    rot = np.asarray(npz["camera_rotation"], np.float64).reshape(3, 3)
+    t = np.asarray(npz["camera_translation"], np.float64).reshape(3)
+    if "vertices" in npz:
+        return mesh_vertices(npz["vertices"], rot, t, "camera"), faces
+    v = np.asarray(mesh.vertices, np.float64)
+    conv = str(npz.get("mesh_convention", "camera"))
+    flip = np.diag([1.0, -1.0, -1.0])
+    if conv == "opengl":
+        return v @ flip, faces
+    if conv == "reference":
+        return mesh_vertices(v @ flip, rot, t, "camera"), faces
+    return v, faces
+
+
+def run_render(
+    output_folder: pathlib.Path,
+    data_folder: pathlib.Path | None = None,
+    *,
+    quiet: bool = False,
+    progress: bool = True,
+) -> int:
+    """Re-render ``images/<image>/<person>/output.png`` and ``side.png`` from saved results.
+
+    Reads ``results/<image>/<person>.npz`` (never unpickles) and the mesh from ``meshes/``;
+    the background image is the path saved in the results, else
+    ``<data_folder>/images/<image>.*``, else grey. Returns an exit code (0 when at least one
+    person was rendered).
+    """
+    from ._data import _find_images
+    from ._render import load_image
+
+    log = _Log(quiet)
+    out = pathlib.Path(output_folder)
+    files = sorted((out / "results").glob("*/*.npz"))
+    if not files:
+        log(f"{out / 'results'}: no saved results (*.npz) to render")
+        return EXIT_NOTHING_FITTED
+    imgs = _find_images(pathlib.Path(data_folder) / "images") if data_folder else {}
+    n_ok = 0
+    from tqdm import tqdm
+
+    for f in tqdm(
+        files, unit="person", desc="jsmplx render", disable=not progress or quiet, file=sys.stderr
+    ):
+        image_stem, person = f.parent.name, int(f.stem)
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                npz = {k: z[k] for k in z.files}
+            obj = person_paths(out, image_stem, person)["obj"]
+            v_cam, faces = _camera_vertices_from_files(npz, obj)
+            w, h = (int(x) for x in npz["image_size"])
+            ipath = str(npz.get("image_path", ""))
+            candidates = [pathlib.Path(ipath)] if ipath else []
+            if image_stem in imgs:
+                candidates.insert(0, imgs[image_stem])
+            image = None
+            for c in candidates:
+                try:
+                    image = load_image(c)
+                    break
+                except Exception:  # noqa: BLE001,S112 - try the next, then grey
+                    continue
+            fitted = npz.get("joints_2d")
+            overlay, side = _render_person(
+                v_cam,
+                faces,
+                float(npz["focal_length"]),
+                npz["camera_center"],
+                (w, h),
+                image,
+                npz.get("keypoints_2d"),
+                fitted,
+            )
+            paths = person_paths(out, image_stem, person)
+            with _defer_interrupt():
+                write_png(paths["overlay"], overlay)
+                write_png(paths["side"], side)
+            n_ok += 1
+        except KeyboardInterrupt:
+            log("interrupted")
+            return EXIT_INTERRUPTED
+        except Exception as err:  # noqa: BLE001 - one bad result file does not stop the rest
+            log(f"{f}: cannot render ({_one_line(err)})")
+    log(f"rendered {n_ok} of {len(files)} persons")
+    return EXIT_OK if n_ok else EXIT_NOTHING_FITTED
+
+
+# --------------------------------------------------------------------------------------------
+# evaluate (REFERENCE.md §9)
+# --------------------------------------------------------------------------------------------
+
+
+def procrustes_align(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """``pred`` ``(N, 3)`` after the similarity transform (scale, rotation, translation) that
+    best maps it onto ``gt`` in least squares (Umeyama 1991, with the reflection guard)."""
+    p = np.asarray(pred, np.float64)
+    g = np.asarray(gt, np.float64)
+    mp, mg = p.mean(0), g.mean(0)
+    pc, gc = p - mp, g - mg
+    var = (pc**2).sum()
+    if var <= 0:
+        return np.broadcast_to(mg, p.shape).copy()
+    u, s, vt = np.linalg.svd(gc.T @ pc)
+    d = np.ones(3)
+    d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
+    rot = (u * d) @ vt
+    scale = (s * d).sum() / var
+    return scale * pc @ rot.T + mg
+
+
+def run_evaluate(
+    output_folder: pathlib.Path,
+    ground_truth: pathlib.Path,
+    *,
+    quiet: bool = False,
+    body_joints: int = 22,
+) -> dict[str, Any]:
+    """PA-MPJPE and v2v (mm) of saved results against ground truth.
+
+    Ground truth: ``<ground_truth>/<image>/<person:03d>.npz`` with ``joints_3d`` (and
+    ``vertices``), any frame. Each error is computed after its own similarity Procrustes
+    alignment: ``pa_mpjpe_body_mm`` on the first ``body_joints`` joints (pelvis … wrists),
+    ``pa_mpjpe_mm`` on all joints the two share, ``v2v_mm`` on the vertices. Returns
+    per-person rows and means; writes ``evaluation.json`` in ``output_folder``.
+    """
+    log = _Log(quiet)
+    out = pathlib.Path(output_folder)
+    rows: list[dict[str, Any]] = []
+    missing: list[str] = []
+    for g in sorted(pathlib.Path(ground_truth).glob("*/*.npz")):
+        res = out / "results" / g.parent.name / g.name
+        if not res.is_file():
+            missing.append(f"{g.parent.name}/{g.stem}")
+            continue
+        with np.load(g, allow_pickle=False) as zg, np.load(res, allow_pickle=False) as zr:
+            row: dict[str, Any] = {"image": g.parent.name, "person": int(g.stem)}
+            jg, jr = zg["joints_3d"].reshape(-1, 3), zr["joints_3d"].reshape(-1, 3)
+            n = min(len(jg), len(jr))
+            nb = min(body_joints, n)
+            for name, m in (("pa_mpjpe_body_mm", nb), ("pa_mpjpe_mm", n)):
+                al = procrustes_align(jr[:m], jg[:m])
+                row[name] = float(np.linalg.norm(al - jg[:m], axis=1).mean() * 1000.0)
+            if "vertices" in zg.files and "vertices" in zr.files:
+                vg, vr = zg["vertices"].reshape(-1, 3), zr["vertices"].reshape(-1, 3)
+                if vg.shape == vr.shape:
+                    al = procrustes_align(vr, vg)
+                    row["v2v_mm"] = float(np.linalg.norm(al - vg, axis=1).mean() * 1000.0)
+            rows.append(row)
+    means = {
+        k: float(np.mean([r[k] for r in rows if k in r]))
+        for k in ("pa_mpjpe_body_mm", "pa_mpjpe_mm", "v2v_mm")
+        if any(k in r for r in rows)
+    }
+    report = {"persons": len(rows), "missing": missing, "mean": means, "per_person": rows}
+    write_json(out / "evaluation.json", report)
+    for m in missing:
+        log(f"{m}: no result to evaluate")
+    return report

@@ -1,0 +1,358 @@
+"""Overlay rendering without OpenGL: a vectorised z-buffer rasteriser in numpy.
+
+Camera convention (the one the fit uses, REFERENCE.md §6): a pinhole at the origin looking
+down **+z**, x to the right, y **down** (OpenCV). A camera-frame point ``(X, Y, Z)`` with
+``Z > 0`` lies in front of the camera and lands at pixel ``u = fx·X/Z + cx``,
+``v = fy·Y/Z + cy``; integer pixel coordinates are pixel *centres* (column ``u``, row ``v``),
+the same coordinates as the OpenPose keypoints. Triangles with a vertex at ``Z <= near`` are
+dropped (no clipping).
+
+Rasterisation works per triangle bounding box: every candidate pixel of every box is generated
+at once with ``np.repeat``, tested with the triangle's edge functions (barycentric coordinates
+``b_i = (A_i u + B_i v + C_i) / 2·area``), and the nearest depth wins per pixel. Depth and
+barycentrics are perspective-correct (``1/Z`` is affine in screen space). Work is chunked so
+that memory stays bounded for large triangles. Shading is two-sided Lambert with smooth,
+area-weighted vertex normals and a light near the camera.
+"""
+
+from __future__ import annotations
+
+import pathlib
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "Raster",
+    "project",
+    "rasterize",
+    "shade",
+    "load_image",
+    "draw_keypoints",
+    "render_overlay",
+    "render_side_view",
+    "rotate_about_vertical",
+    "MESH_COLOR",
+    "DETECTED_COLOR",
+    "FITTED_COLOR",
+]
+
+MESH_COLOR = (0.62, 0.74, 0.93)
+"""Base colour (RGB in [0, 1]) of the rendered body."""
+
+DETECTED_COLOR = (40, 220, 40)
+"""Detected keypoints: filled green discs."""
+
+FITTED_COLOR = (235, 40, 40)
+"""Fitted (projected model) keypoints: red rings; a yellow line joins each pair."""
+
+_ERROR_COLOR = (250, 220, 40)
+_CHUNK = 2_000_000  # candidate pixels per chunk (~100 MB of temporaries at most)
+
+
+@dataclass(frozen=True)
+class Raster:
+    """Per-pixel result of :func:`rasterize` for an ``H × W`` image.
+
+    ``depth`` ``(H, W)`` float64, camera Z of the visible surface (``inf`` where empty);
+    ``face`` ``(H, W)`` int64 index of the visible triangle (``-1`` where empty);
+    ``bary`` ``(H, W, 3)`` float64 perspective-correct barycentric coordinates (zeros where
+    empty).
+    """
+
+    depth: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray
+
+    @property
+    def mask(self) -> np.ndarray:
+        """``(H, W)`` bool, ``True`` where a triangle is visible."""
+        return self.face >= 0
+
+
+def _focal_pair(focal: float | tuple[float, float] | np.ndarray) -> tuple[float, float]:
+    f = np.broadcast_to(np.asarray(focal, np.float64).reshape(-1), (2,))
+    return float(f[0]), float(f[1])
+
+
+def project(
+    points: np.ndarray,
+    focal: float | tuple[float, float],
+    center: tuple[float, float] | np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection of camera-frame points ``(N, 3)``: returns ``(uv (N, 2), Z (N,))``.
+
+    ``u = fx·X/Z + cx``, ``v = fy·Y/Z + cy`` (see the module docstring). Points with ``Z <= 0``
+    give meaningless ``uv``; callers mask them by ``Z``.
+    """
+    fx, fy = _focal_pair(focal)
+    p = np.asarray(points, np.float64)
+    z = p[:, 2]
+    safe = np.where(np.abs(z) > 1e-12, z, 1e-12)
+    uv = np.stack([fx * p[:, 0] / safe + center[0], fy * p[:, 1] / safe + center[1]], -1)
+    return uv, z
+
+
+def rasterize(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    focal: float | tuple[float, float],
+    center: tuple[float, float] | np.ndarray,
+    size: tuple[int, int],
+    near: float = 1e-3,
+) -> Raster:
+    """Z-buffer rasterisation of a triangle mesh in camera coordinates.
+
+    ``vertices`` ``(V, 3)`` camera frame (see module docstring), ``faces`` ``(F, 3)`` int,
+    ``size`` ``(W, H)``. A pixel centre on a shared edge is covered by either triangle; both
+    windings are accepted (no back-face culling: the z-buffer decides).
+    """
+    w_img, h_img = int(size[0]), int(size[1])
+    depth = np.full(h_img * w_img, np.inf)
+    face_id = np.full(h_img * w_img, -1, np.int64)
+    bary = np.zeros((h_img * w_img, 3))
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    if faces.shape[0] == 0 or w_img <= 0 or h_img <= 0:
+        return Raster(
+            depth.reshape(h_img, w_img),
+            face_id.reshape(h_img, w_img),
+            bary.reshape(h_img, w_img, 3),
+        )
+    uv, z = project(vertices, focal, center)
+    tu, tv, tz = uv[faces, 0], uv[faces, 1], z[faces]  # (F, 3) each
+    with np.errstate(invalid="ignore"):
+        ok = np.all(tz > near, axis=1) & np.all(np.isfinite(uv[faces]).reshape(-1, 6), axis=1)
+        x0 = np.ceil(tu.min(1)).clip(0, w_img)
+        x1 = np.floor(tu.max(1)).clip(-1, w_img - 1)
+        y0 = np.ceil(tv.min(1)).clip(0, h_img)
+        y1 = np.floor(tv.max(1)).clip(-1, h_img - 1)
+    ok &= (x1 >= x0) & (y1 >= y0)
+    # Edge functions: b_i = (A_i u + B_i v + C_i) / area2 for the edge opposite vertex i.
+    area2 = (tu[:, 1] - tu[:, 0]) * (tv[:, 2] - tv[:, 0]) - (tu[:, 2] - tu[:, 0]) * (
+        tv[:, 1] - tv[:, 0]
+    )
+    ok &= np.abs(area2) > 1e-12
+    idx = np.nonzero(ok)[0]
+    if idx.size == 0:
+        return Raster(
+            depth.reshape(h_img, w_img),
+            face_id.reshape(h_img, w_img),
+            bary.reshape(h_img, w_img, 3),
+        )
+    tu, tv, tz, area2 = tu[idx], tv[idx], tz[idx], area2[idx]
+    j, k = [1, 2, 0], [2, 0, 1]
+    coef_a = (tv[:, j] - tv[:, k]) / area2[:, None]
+    coef_b = (tu[:, k] - tu[:, j]) / area2[:, None]
+    coef_c = (tu[:, j] * tv[:, k] - tu[:, k] * tv[:, j]) / area2[:, None]
+    inv_z = 1.0 / tz
+    eps = 1e-9
+    # Scanline spans: for each triangle row y, b_i(x) = A_i x + K_i is affine in x, so the
+    # covered pixels form one interval [xl, xr] bounded by the three half-planes b_i >= -eps.
+    fy0 = y0[idx].astype(np.int64)
+    heights = y1[idx].astype(np.int64) - fy0 + 1
+    row_face = np.repeat(np.arange(idx.size), heights)
+    row_y = fy0[row_face] + (
+        np.arange(row_face.size) - np.repeat(np.cumsum(heights) - heights, heights)
+    )
+    ra = coef_a[row_face]
+    rk = coef_b[row_face] * row_y[:, None] + coef_c[row_face]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bound = (-eps - rk) / ra
+    lo = np.where(ra > 0, bound, -np.inf).max(1)
+    hi = np.where(ra < 0, bound, np.inf).min(1)
+    flat_out = ((ra == 0) & (rk < -eps)).any(1)
+    xl = np.maximum(np.ceil(lo), x0[idx][row_face])
+    xr = np.minimum(np.floor(hi), x1[idx][row_face])
+    counts = np.where(flat_out, 0.0, np.clip(xr - xl + 1, 0, None)).astype(np.int64)
+    xl = np.where(counts > 0, xl, 0).astype(np.int64)
+    # Perspective-correct weights b_i / Z_i at the span start, and their step per pixel.
+    bz_start = (ra * xl[:, None] + rk) * inv_z[row_face]
+    bz_step = ra * inv_z[row_face]
+    ends = np.cumsum(counts)
+    start_row = 0
+    n_rows = counts.size
+    while start_row < n_rows:
+        base = ends[start_row] - counts[start_row]
+        stop = max(int(np.searchsorted(ends, base + _CHUNK, side="right")), start_row + 1)
+        n = counts[start_row:stop]
+        total = int(n.sum())
+        if total:
+            rows = np.repeat(np.arange(start_row, stop), n)
+            dx = np.arange(total) - np.repeat(ends[start_row:stop] - n - base, n)
+            bz = bz_start[rows] + bz_step[rows] * dx[:, None]
+            iz = bz.sum(1)
+            d = np.where(iz > 0, 1.0 / np.where(iz > 0, iz, 1.0), np.inf)
+            pix = row_y[rows] * w_img + xl[rows] + dx
+            # Nearest candidate per pixel, against the depth buffer so far: after the
+            # unbuffered minimum, a candidate wins iff its depth is the pixel's new minimum
+            # (ties at shared edges pick either triangle; both are correct).
+            before = depth[pix]
+            np.minimum.at(depth, pix, d)
+            win = np.nonzero((d == depth[pix]) & (d < before))[0]
+            pw = pix[win]
+            face_id[pw] = idx[row_face[rows[win]]]
+            bary[pw] = np.clip(bz[win] * d[win, None], 0.0, None)
+        start_row = stop
+    return Raster(
+        depth.reshape(h_img, w_img), face_id.reshape(h_img, w_img), bary.reshape(h_img, w_img, 3)
+    )
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals ``(V, 3)`` (zero-area faces contribute nothing)."""
+    v = np.asarray(vertices, np.float64)
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    vn = np.zeros_like(v)
+    for c in range(3):
+        np.add.at(vn, faces[:, c], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return vn / np.where(norm > 1e-20, norm, 1.0)
+
+
+def shade(
+    raster: Raster,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    color: tuple[float, float, float] = MESH_COLOR,
+    light_dir: tuple[float, float, float] = (0.25, -0.45, -1.0),
+    ambient: float = 0.3,
+) -> np.ndarray:
+    """Two-sided Lambert shading of a :class:`Raster`: ``(H, W, 3)`` float in [0, 1].
+
+    ``intensity = ambient + (1 − ambient)·|n·l|`` with ``n`` the interpolated vertex normal and
+    ``l`` the unit ``light_dir`` (camera frame, pointing from the surface to the light; the
+    default is slightly above and right of the camera). Empty pixels are 0.
+    """
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    h, w = raster.face.shape
+    out = np.zeros((h, w, 3))
+    m = raster.mask
+    if not m.any():
+        return out
+    vn = _vertex_normals(vertices, faces)
+    fid = raster.face[m]
+    n = np.einsum("pk,pkd->pd", raster.bary[m], vn[faces[fid]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+    lvec = np.asarray(light_dir, np.float64)
+    lvec = lvec / np.linalg.norm(lvec)
+    inten = ambient + (1.0 - ambient) * np.abs(n @ lvec)
+    out[m] = inten[:, None] * np.asarray(color)[None, :]
+    return out
+
+
+def load_image(path: str | pathlib.Path) -> np.ndarray:
+    """An image file as ``(H, W, 3)`` uint8 RGB, EXIF orientation applied (as OpenCV does)."""
+    from PIL import Image, ImageOps
+
+    with Image.open(path) as img:
+        img = ImageOps.exif_transpose(img)
+        return np.asarray(img.convert("RGB"), np.uint8).copy()
+
+
+def draw_keypoints(
+    image: np.ndarray,
+    detected: np.ndarray | None,
+    fitted: np.ndarray | None = None,
+    conf_threshold: float = 0.0,
+    radius: int | None = None,
+) -> np.ndarray:
+    """Draw detected vs fitted 2D keypoints on ``image`` ``(H, W, 3)`` uint8 (a copy).
+
+    ``detected`` ``(K, 3)`` rows ``(x, y, conf)``: points with ``conf > conf_threshold`` are
+    green discs. ``fitted`` ``(K, 2)`` (same order): red rings for those same points, joined to
+    their detection by a yellow line (the residual). ``radius`` defaults to ~0.5% of the
+    smaller image side (at least 2 px).
+    """
+    from skimage import draw
+
+    out = np.array(image, np.uint8, copy=True)
+    h, w = out.shape[:2]
+    r = radius if radius is not None else max(2, int(round(min(h, w) / 200)))
+    if detected is None:
+        return out
+    det = np.asarray(detected, np.float64)
+    use = np.isfinite(det).all(1) & (det[:, 2] > conf_threshold)
+    fit = None if fitted is None else np.asarray(fitted, np.float64)[:, :2]
+    if fit is not None:
+        use_fit = use & np.isfinite(fit).all(1)
+        for i in np.nonzero(use_fit)[0]:
+            (x0, y0), (x1, y1) = det[i, :2], fit[i]
+            if max(abs(x0), abs(y0), abs(x1), abs(y1)) > 1e6:
+                continue
+            rr, cc = draw.line(int(round(y0)), int(round(x0)), int(round(y1)), int(round(x1)))
+            keep = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+            out[rr[keep], cc[keep]] = _ERROR_COLOR
+    for i in np.nonzero(use)[0]:
+        rr, cc = draw.disk((det[i, 1], det[i, 0]), r, shape=(h, w))
+        out[rr, cc] = DETECTED_COLOR
+    if fit is not None:
+        for i in np.nonzero(use & np.isfinite(fit).all(1))[0]:
+            if np.abs(fit[i]).max() > 1e6:
+                continue
+            for dr in (0, 1):
+                rr, cc = draw.circle_perimeter(
+                    int(round(fit[i, 1])), int(round(fit[i, 0])), r + 1 + dr, shape=(h, w)
+                )
+                out[rr, cc] = FITTED_COLOR
+    return out
+
+
+def render_overlay(
+    image: np.ndarray | None,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    focal: float | tuple[float, float],
+    center: tuple[float, float] | np.ndarray,
+    size: tuple[int, int] | None = None,
+    keypoints: np.ndarray | None = None,
+    fitted_2d: np.ndarray | None = None,
+    alpha: float = 0.8,
+) -> np.ndarray:
+    """The shaded mesh blended over ``image``, keypoints drawn: ``(H, W, 3)`` uint8.
+
+    ``vertices`` are in camera coordinates. ``image`` ``(H, W, 3)`` uint8 or ``None`` (then a
+    mid-grey background of ``size`` ``(W, H)``). Where the mesh is visible the result is
+    ``alpha·shaded + (1 − alpha)·image``. ``keypoints`` / ``fitted_2d`` are passed to
+    :func:`draw_keypoints` (only points with positive confidence are drawn).
+    """
+    if image is None:
+        if size is None:
+            raise ValueError("render_overlay needs an image or a size")
+        image = np.full((int(size[1]), int(size[0]), 3), 128, np.uint8)
+    h, w = image.shape[:2]
+    ras = rasterize(vertices, faces, focal, center, (w, h))
+    rgb = shade(ras, vertices, faces)
+    base = image.astype(np.float64) / 255.0
+    m = ras.mask[..., None]
+    blended = np.where(m, alpha * rgb + (1.0 - alpha) * base, base)
+    out = np.clip(np.round(blended * 255.0), 0, 255).astype(np.uint8)
+    return draw_keypoints(out, keypoints, fitted_2d)
+
+
+def rotate_about_vertical(vertices: np.ndarray, degrees: float = 90.0) -> np.ndarray:
+    """Rotate camera-frame ``vertices`` about the vertical (camera y) axis through their
+    centroid, by ``degrees`` (positive turns +z towards +x)."""
+    v = np.asarray(vertices, np.float64)
+    c = v.mean(0)
+    a = np.radians(degrees)
+    rot = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    return (v - c) @ rot.T + c
+
+
+def render_side_view(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    focal: float | tuple[float, float],
+    center: tuple[float, float] | np.ndarray,
+    size: tuple[int, int],
+    degrees: float = 90.0,
+    background: tuple[int, int, int] = (255, 255, 255),
+) -> np.ndarray:
+    """The mesh turned by ``degrees`` about the vertical axis through its centroid, seen by the
+    same camera, on a plain background: ``(H, W, 3)`` uint8 of ``size`` ``(W, H)``."""
+    v = rotate_about_vertical(vertices, degrees)
+    ras = rasterize(v, faces, focal, center, size)
+    rgb = shade(ras, v, faces)
+    bg = np.broadcast_to(np.asarray(background, np.float64) / 255.0, rgb.shape)
+    out = np.where(ras.mask[..., None], rgb, bg)
+    return np.clip(np.round(out * 255.0), 0, 255).astype(np.uint8)
