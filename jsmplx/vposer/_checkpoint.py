@@ -201,9 +201,7 @@ class _TorchUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
         obj = _find_allowed(module, name)
         if obj is None:
-            raise UnsafeCheckpointError(
-                f"{self._source}: refuses to load global '{module}.{name}'"
-            )
+            raise UnsafeCheckpointError(f"{self._source}: refuses to load global '{module}.{name}'")
         return obj
 
     def persistent_load(self, pid: Any) -> Any:

@@ -8,6 +8,7 @@ off. A train-mode forward pass (batch statistics, dropout) is here too, for ``_t
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -108,6 +109,7 @@ def _softplus(x: Array) -> Array:
     return jnp.where(x > 20.0, x, jnp.logaddexp(x, 0.0))
 
 
+@jax.jit
 def encode(
     params: VPoserParams, pose: Float[Array, "*batch 63"]
 ) -> tuple[Float[Array, "*batch latent"], Float[Array, "*batch latent"]]:
@@ -115,7 +117,8 @@ def encode(
 
     ``pose`` is the axis-angle body pose (joints 1–21, flattened); leading batch dimensions are
     allowed. ``std = softplus(logvar-layer output)`` as human_body_prior computes it (the layer
-    is named logvar but its output is passed through softplus, not ``exp(½·)``).
+    is named logvar but its output is passed through softplus, not ``exp(½·)``). Jitted;
+    ``params.version`` is static (part of the pytree structure).
     """
     s = leaky_slope(params.version)
     h = params.enc_bn1(pose)
@@ -129,7 +132,9 @@ def encode(
     return params.enc_mu(h), _softplus(params.enc_logvar(h))
 
 
-def decode_sixd(params: VPoserParams, z: Float[Array, "*batch latent"]) -> Float[Array, "*batch 21 6"]:
+def decode_sixd(
+    params: VPoserParams, z: Float[Array, "*batch latent"]
+) -> Float[Array, "*batch 21 6"]:
     """Decoder MLP up to its 126 outputs, grouped as 6 consecutive numbers per joint."""
     s = leaky_slope(params.version)
     h = _leaky(params.dec_fc1(z), s)
@@ -138,6 +143,7 @@ def decode_sixd(params: VPoserParams, z: Float[Array, "*batch latent"]) -> Float
     return out.reshape(*out.shape[:-1], NUM_JOINTS, 6)
 
 
+@jax.jit
 def decode(
     params: VPoserParams, z: Float[Array, "*batch latent"]
 ) -> tuple[Float[Array, "*batch 21 3"], Float[Array, "*batch 21 3 3"]]:
@@ -146,7 +152,7 @@ def decode(
     The 126 outputs are read per joint as a 3×2 matrix (row-major) and orthonormalised by
     Gram–Schmidt (6D representation, :func:`jsmplx._rotations.sixd_to_matrix`); axis-angle is
     recovered by the quaternion four-case method as torchgeometry does. Leading batch
-    dimensions are allowed.
+    dimensions are allowed. Jitted; ``params.version`` is static.
     """
     rot = sixd_to_matrix(decode_sixd(params, z))
     return matrix_to_axis_angle(rot), rot
@@ -209,6 +215,7 @@ def _bn_init(n: int, dtype: jnp.dtype) -> BatchNorm:
     )
 
 
+@functools.partial(jax.jit, static_argnames=("version", "latent_dim", "hidden", "dtype"))
 def init(
     key: PRNGKeyArray,
     version: int = 2,
