@@ -45,6 +45,8 @@ def triangles_intersect(
     the gap exceeds ``margin·|a|``: the result is then a superset of the pairs closer than
     ``margin``. Pure and elementwise over the leading batch axes.
     """
+    shape = jnp.broadcast_shapes(t1.shape, t2.shape)
+    t1, t2 = jnp.broadcast_to(t1, shape), jnp.broadcast_to(t2, shape)
     origin = t1[..., :1, :]
     p = t1 - origin
     q = t2 - origin

@@ -1,0 +1,174 @@
+"""Self-collision benchmark: BVH detection + conical penalty against the all-pairs baseline.
+
+Mesh: the procedural ellipsoid body of ``jsmplx.collision._demo_body`` trimmed to the official
+SMPL-X face count (20,908), in a pose with real self-contact (left forearm through the torso,
+right hand on the thigh and pelvis, thighs and knees pressed together), parts labelled by SMPL-X
+joint and filtered as SMPLify-X does. float32, one CPU device. Timed: detection alone
+(build + traverse + exact test), the penalty with its gradient on the detected pairs, and both
+in one ``jit``, at B = 1 and (``vmap``) B = 16; the baseline is the all-pairs detection
+(``find_collisions_brute_force``, box prefilter then the same exact test) in the same run.
+
+    python -m benchmarks.collision [--reps 20] [--no-write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jsmplx import collision as C
+from jsmplx.collision._bvh import _detect, level_capacities
+from jsmplx.collision._demo_body import demo_body
+
+from ._common import append_results, env_line
+
+N_FACES = 20_908
+MAX_COLLISIONS = 1024
+# Capacities sized from the level counts of this mesh (printed below) with head-room: part
+# filtering keeps at most ~12k node pairs on any level, so levels stop growing at max_pairs.
+TUNED = dict(node_capacity=12, max_pairs=16_384, max_candidates=4096)
+UNFILTERED = dict(node_capacity=8, max_pairs=None, max_candidates=16_384)
+
+
+def _times(fn, reps):
+    jax.block_until_ready(fn())
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        out.append(time.perf_counter() - t0)
+    return 1e3 * float(np.min(out)), 1e3 * float(np.median(out))
+
+
+def _temp_mib(jitted, *args):
+    mem = jitted.lower(*args).compile().memory_analysis()
+    if mem is None:
+        return float("nan")
+    total = mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes
+    return total / 2**20
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    args = ap.parse_args(argv)
+
+    v, f, parts = demo_body(
+        arm_flex=np.deg2rad(90),
+        contact=True,
+        torso_subdiv=4,
+        head_subdiv=4,
+        limb_subdiv=3,
+        hand_subdiv=2,
+        n_faces=N_FACES,
+    )
+    tri = jnp.asarray(v[f], jnp.float32)
+    faces, fparts = jnp.asarray(f), jnp.asarray(parts)
+    parents = jnp.asarray(C.SMPLX_PARENTS, jnp.int32)
+    kw = dict(faces=faces, face_parts=fparts, part_parents=parents)
+
+    def detect(t):
+        return C.find_collisions(t, MAX_COLLISIONS, **kw, **TUNED)
+
+    def penalty(t, pairs):
+        return jax.value_and_grad(C.penetration_penalty)(t, pairs)
+
+    def both(t):
+        pairs, count, overflow = detect(t)
+        e, g = penalty(t, pairs)
+        return e, g, count, overflow
+
+    det_j, pen_j, both_j = jax.jit(detect), jax.jit(penalty), jax.jit(both)
+    pairs, count, overflow = det_j(tri)
+    assert not bool(overflow), "tuned capacities overflowed"
+    counts = np.asarray(
+        jax.jit(lambda t: _detect(t, MAX_COLLISIONS, faces, fparts, parents,
+                                  C.SMPLX_IGNORED_PART_PAIRS, 0.0, 32, 1 << 17, 1 << 16)[3])(tri)
+    )  # fmt: skip
+    caps = level_capacities(N_FACES, TUNED["node_capacity"], TUNED["max_pairs"], 0)[:-1]
+
+    rows = []
+    t_det = _times(lambda: det_j(tri), args.reps)
+    t_pen = _times(lambda: pen_j(tri, pairs), args.reps)
+    t_both = _times(lambda: both_j(tri), args.reps)
+    mem_both = _temp_mib(both_j, tri)
+    rows.append(("1", "detection", *t_det, 1))
+    rows.append(("1", "penalty + gradient (pairs given)", *t_pen, 1))
+    rows.append(("1", "detection + penalty + gradient", *t_both, 1))
+
+    # B = 16: the same body under small random rigid jitters, vmapped.
+    rng = np.random.default_rng(0)
+    shifts = jnp.asarray(1e-3 * rng.standard_normal((args.batch, 1, 1, 3)), jnp.float32)
+    batch = tri[None] + shifts
+    vboth = jax.jit(jax.vmap(both))
+    _, _, bcount, boverflow = vboth(batch)
+    assert not bool(jnp.any(boverflow))
+    t_vboth = _times(lambda: vboth(batch), max(3, args.reps // 4))
+    mem_vboth = _temp_mib(vboth, batch)
+    rows.append((str(args.batch), "detection + penalty + gradient, vmap", *t_vboth, args.batch))
+    mboth = jax.jit(lambda b: jax.lax.map(both, b))
+    t_mboth = _times(lambda: mboth(batch), max(3, args.reps // 4))
+    rows.append((str(args.batch), "detection + penalty + gradient, lax.map", *t_mboth, args.batch))
+
+    # Unfiltered detection (no body parts: every non-adjacent pair counts), for reference.
+    unf = jax.jit(lambda t: C.find_collisions(t, 4096, faces=faces, **UNFILTERED))
+    _, ucount, uover = unf(tri)
+    t_unf = _times(lambda: unf(tri), args.reps)
+    rows.append(("1", "detection, no part filter", *t_unf, 1))
+
+    # Baseline: all pairs, same exact test, in the same run.
+    brute = jax.jit(lambda t: C.find_collisions_brute_force(t, MAX_COLLISIONS, **kw))
+    bpairs, bcount1, bover = brute(tri)
+    same = {tuple(p) for p in np.asarray(pairs)[: int(count)]} == {
+        tuple(p) for p in np.asarray(bpairs)[: int(bcount1)]
+    }
+    t_brute = _times(lambda: brute(tri), 2)
+    ratio = t_brute[0] / t_det[0]
+
+    peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    load = os.getloadavg()
+    lines = [
+        f"Mesh: procedural ellipsoid body, {N_FACES:,} faces (official SMPL-X count), pose with "
+        f"self-contact; float32; SMPL-X part filter. Pairs found: {int(count)} "
+        f"({int(ucount)} without the part filter); all-pairs baseline finds the same set: {same}. "
+        f"Load average during the run: {load[0]:.1f} / {load[1]:.1f} on "
+        f"{os.cpu_count()} cores (the machine is shared; min is the cleaner figure).",
+        "",
+        "| B | step | min ms | median ms | ms per mesh (min) |",
+        "|---:|---|---:|---:|---:|",
+    ]
+    for b, name, tmin, tmed, nb in rows:
+        lines.append(f"| {b} | {name} | {tmin:.1f} | {tmed:.1f} | {tmin / nb:.2f} |")
+    lines.append(f"| 1 | all-pairs baseline detection | {t_brute[0]:.0f} | {t_brute[1]:.0f} | "
+                 f"{t_brute[0]:.0f} |")  # fmt: skip
+    lines += [
+        "",
+        f"BVH detection vs all-pairs baseline (B = 1, min): **{ratio:.0f}x** faster.  ",
+        f"Cadence: the penalty with its gradient on reused pairs costs {t_pen[0]:.1f} ms against "
+        f"{t_det[0]:.1f} ms for a detection, so evaluations that reuse pairs (e.g. inside the line "
+        f"search, with detection once per iteration) cost ~{100 * t_pen[0] / t_both[0]:.0f}% of "
+        f"one that detects.  ",
+        f"Capacities: max_collisions {MAX_COLLISIONS}, {TUNED}; level buffers {list(caps)}.  ",
+        f"Node pairs kept per level (ample capacities): {counts.tolist()}.  ",
+        f"XLA buffers (arguments + outputs + temporaries): {mem_both:.1f} MiB at B = 1, "
+        f"{mem_vboth:.1f} MiB at B = {args.batch}; process peak RSS {peak_rss:.0f} MiB.",
+    ]
+    body = "\n".join(lines)
+    print(env_line())
+    print(body)
+    if not args.no_write:
+        append_results("Collision", body, "python -m benchmarks.collision")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

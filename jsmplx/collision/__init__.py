@@ -1,0 +1,39 @@
+"""Self-collision penalizer of SMPLify-X (REFERENCE §7, supplementary §2).
+
+Detection (no gradient): :func:`find_collisions` builds a linear BVH over the posed triangles
+inside ``jit`` and returns the intersecting face pairs, filtered by body part.
+Penalty (differentiable): :func:`penetration_penalty` evaluates the conical distance field of
+eq. (1)–(4) on those pairs.
+"""
+
+from ._brute import find_collisions_brute_force as find_collisions_brute_force
+from ._bvh import find_collisions as find_collisions
+from ._bvh import level_capacities as level_capacities
+from ._bvh import morton_codes as morton_codes
+from ._bvh import morton_order as morton_order
+from ._parts import SMPLX_IGNORED_PART_PAIRS as SMPLX_IGNORED_PART_PAIRS
+from ._parts import SMPLX_PARENTS as SMPLX_PARENTS
+from ._parts import face_parts_from_weights as face_parts_from_weights
+from ._parts import filter_pairs as filter_pairs
+from ._parts import load_part_segmentation as load_part_segmentation
+from ._parts import part_pair_mask as part_pair_mask
+from ._penalty import cone_field as cone_field
+from ._penalty import penetration_penalty as penetration_penalty
+from ._tritri import triangles_intersect as triangles_intersect
+
+__all__ = [
+    "find_collisions",
+    "find_collisions_brute_force",
+    "penetration_penalty",
+    "cone_field",
+    "triangles_intersect",
+    "morton_codes",
+    "morton_order",
+    "level_capacities",
+    "filter_pairs",
+    "part_pair_mask",
+    "face_parts_from_weights",
+    "load_part_segmentation",
+    "SMPLX_PARENTS",
+    "SMPLX_IGNORED_PART_PAIRS",
+]
