@@ -63,7 +63,10 @@ class FitOptions:
     ``rtol`` the relative-loss-change stop, ``flip_threshold`` the 2D shoulder distance (px)
     under which the flipped orientation is also tried, ``use_collision`` enables the
     self-collision term from stage ``collision_start`` on (set by :meth:`for_schedule`;
-    ``None`` means no stage evaluates the full mesh).
+    ``None`` means no stage evaluates the full mesh). ``collision_every`` is the detection
+    cadence: colliding pairs are detected every ``collision_every`` L-BFGS iterations and
+    reused in between (the L-BFGS memory restarts with each detection), so a collision stage
+    runs ``ceil(max_iters / collision_every)`` blocks.
     """
 
     max_iters: int = 30
@@ -74,6 +77,7 @@ class FitOptions:
     flip_threshold: float = 25.0
     use_collision: bool = True
     collision_start: int | None = None
+    collision_every: int = 10
 
     def for_schedule(self, schedule: StageWeights) -> FitOptions:
         """These options with ``collision_start`` set to the first stage of ``schedule`` whose
@@ -84,7 +88,13 @@ class FitOptions:
 
 
 class SelfCollision(eqx.Module):
-    """The collision term's set-up: faces, face parts, part parents and capacities."""
+    """The collision term's set-up: faces, face parts, part parents and capacities.
+
+    ``max_collisions`` pairs are kept per mesh; ``node_capacity``, ``max_pairs`` and
+    ``max_candidates`` size the traversal buffers of :func:`jsmplx.collision.find_collisions`
+    (tuned on the official face count, see ``benchmarks/RESULTS.md``); ``margin`` also reports
+    pairs closer than it. Overflow of any buffer is reported by :meth:`detect`.
+    """
 
     faces: Array
     face_parts: Array
@@ -92,17 +102,56 @@ class SelfCollision(eqx.Module):
     max_collisions: int = eqx.field(static=True, default=1024)
     sigma: float = eqx.field(static=True, default=1e-4)
     penalize_outside: bool = eqx.field(static=True, default=True)
+    margin: float = eqx.field(static=True, default=0.0)
+    node_capacity: int = eqx.field(static=True, default=12)
+    max_pairs: int | None = eqx.field(static=True, default=16384)
+    max_candidates: int | None = eqx.field(static=True, default=4096)
 
-    def penalty(self, vertices: Float[Array, "V 3"]) -> Float[Array, ""]:
-        """``E_C`` of the posed mesh: pairs detected without gradient, then eq. (1)–(4)."""
-        tris = vertices[self.faces]
-        pairs, _, _ = _collision.find_collisions(
-            jax.lax.stop_gradient(tris),
+    def _find(
+        self, tris: Array, faces: Array, parts: Array, parents: Array
+    ) -> tuple[Array, Array, Array]:
+        return _collision.find_collisions(
+            tris,
             self.max_collisions,
-            faces=self.faces,
-            face_parts=self.face_parts,
-            part_parents=self.part_parents,
+            faces=faces,
+            face_parts=parts,
+            part_parents=parents,
+            margin=self.margin,
+            node_capacity=self.node_capacity,
+            max_pairs=self.max_pairs,
+            max_candidates=self.max_candidates,
         )
+
+    def detect(self, vertices: Float[Array, "V 3"]) -> tuple[Array, Array, Array]:
+        """Colliding face pairs of the posed mesh (no gradient): ``pairs, count, overflow``.
+
+        Under ``vmap`` the meshes are processed one after the other (``lax.map``): on CPU the
+        batched gathers of a vmapped traversal are slower than a loop (benchmarks/RESULTS.md).
+        """
+        tris = jax.lax.stop_gradient(vertices[self.faces])
+
+        @jax.custom_batching.custom_vmap
+        def run(t, faces, parts, parents):
+            return self._find(t, faces, parts, parents)
+
+        @run.def_vmap
+        def _rule(axis_size, in_batched, t, faces, parts, parents):
+            if not any(in_batched):
+                return self._find(t, faces, parts, parents), (False, False, False)
+            args = [
+                a if b else jnp.broadcast_to(a, (axis_size, *a.shape))
+                for a, b in zip((t, faces, parts, parents), in_batched)
+            ]
+            return jax.lax.map(lambda a: self._find(*a), tuple(args)), (True, True, True)
+
+        return run(tris, self.faces, self.face_parts, self.part_parents)
+
+    def penalty(self, vertices: Float[Array, "V 3"], pairs: Array | None = None) -> Float[Array, ""]:
+        """``E_C`` (eq. (1)–(4)) of the posed mesh on ``pairs`` (detected now when None)."""
+        if pairs is None:
+            tris = jax.lax.stop_gradient(vertices[self.faces])
+            pairs, _, _ = self._find(tris, self.faces, self.face_parts, self.part_parents)
+        tris = vertices[self.faces]
         return _collision.penetration_penalty(tris, pairs, self.sigma, self.penalize_outside)
 
 
@@ -112,10 +161,12 @@ def self_collision(
     max_collisions: int = 1024,
     sigma: float = 1e-4,
     penalize_outside: bool = True,
+    margin: float = 0.0,
     segmentation: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> SelfCollision:
     """Collision set-up of a model: face parts from the skinning weights (or a given
-    ``(segm, parents)`` segmentation), parents from the kinematic tree."""
+    ``(segm, parents)`` segmentation), parents from the kinematic tree. ``margin`` (m) also
+    reports pairs closer than it, for reuse while the mesh moves between detections."""
     if segmentation is None:
         parts = _collision.face_parts_from_weights(
             np.asarray(model.faces), np.asarray(model.lbs_weights)
@@ -130,6 +181,7 @@ def self_collision(
         max_collisions=max_collisions,
         sigma=sigma,
         penalize_outside=penalize_outside,
+        margin=margin,
     )
 
 
@@ -138,7 +190,9 @@ class FitResult(eqx.Module):
 
     ``stage_losses[0]`` is the camera stage, ``[1:]`` the annealing stages; ``stage_start``
     the loss at the start of each stage; ``terms`` the weighted terms at the end of each
-    annealing stage; ``loss`` the final objective value.
+    annealing stage; ``loss`` the final objective value; ``collisions`` the number of
+    colliding face pairs of the final mesh (0 without a collision set-up);
+    ``collision_overflow`` whether a detection buffer overflowed during the fit.
     """
 
     variables: FitVariables
@@ -152,6 +206,8 @@ class FitResult(eqx.Module):
     terms: dict[str, Array]
     loss: Float[Array, ""]
     init_depth: Float[Array, ""]
+    collisions: Array
+    collision_overflow: Array
 
 
 def _pi_about(axis: int) -> np.ndarray:
@@ -228,22 +284,36 @@ def _fit_one(
     )
     v = eqx.tree_at(lambda q: (q.transl, q.global_orient), v, (t, go))
 
-    def run_stages(v, weights, with_collision):
-        def body(v, w):
-            fn = lambda y, args: objective(y, data, w, problem, with_collision)  # noqa: E731
-            start, _ = fn(v, None)
-            y, st = minimize(
-                fn,
-                v,
-                None,
-                method=opts.method,
-                max_steps=opts.max_iters,
-                history=opts.history,
-                rtol=opts.rtol,
-            )
-            return y, (start, st.value, st.num_steps, st.aux)
+    def solve(fn, v, args, steps):
+        return minimize(
+            fn, v, args, method=opts.method, max_steps=steps, history=opts.history, rtol=opts.rtol
+        )
 
-        return jax.lax.scan(body, v, weights)
+    def run_stages(v, weights, with_collision):
+        def plain(v, w):
+            fn = lambda y, args: objective(y, data, w, problem)  # noqa: E731
+            start, _ = fn(v, None)
+            y, st = solve(fn, v, None, opts.max_iters)
+            return y, (start, st.value, st.num_steps, st.aux, jnp.zeros((), bool))
+
+        def colliding(v, w):
+            fn = lambda y, pairs: objective(y, data, w, problem, True, pairs)  # noqa: E731
+            every = max(1, min(opts.collision_every, opts.max_iters))
+            blocks = -(-opts.max_iters // every)
+
+            def block(v, _):
+                params, _ = body_params(problem, v)
+                pairs, _, overflow = problem.collision.detect(forward(problem.model, params).vertices)
+                y, st = solve(fn, v, pairs, every)
+                return y, (st.value, st.num_steps, st.aux, overflow)
+
+            params, _ = body_params(problem, v)
+            start, _ = fn(v, problem.collision.detect(forward(problem.model, params).vertices)[0])
+            y, (vals, steps, aux, ovf) = jax.lax.scan(block, v, None, length=blocks)
+            last = jax.tree_util.tree_map(lambda x: x[-1], aux)
+            return y, (start, vals[-1], jnp.sum(steps), last, jnp.any(ovf))
+
+        return jax.lax.scan(colliding if with_collision else plain, v, weights)
 
     n_stages = schedule.body.shape[0]
     split = n_stages
@@ -256,10 +326,16 @@ def _fit_one(
     if split < n_stages:
         v, o = run_stages(v, jax.tree_util.tree_map(lambda x: x[split:], schedule), True)
         outs.append(o)
-    start, end, steps, terms = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *outs)
+    start, end, steps, terms, overflow = jax.tree_util.tree_map(
+        lambda *xs: jnp.concatenate(xs), *outs
+    )
 
     params, pose63 = body_params(problem, v)
     out = forward(problem.model, params)
+    if problem.collision is not None:
+        n_coll = problem.collision.detect(out.vertices)[1]
+    else:
+        n_coll = jnp.zeros((), jnp.int32)
     return FitResult(
         variables=v,
         body_pose=pose63,
@@ -272,6 +348,8 @@ def _fit_one(
         terms=terms,
         loss=end[-1],
         init_depth=depth,
+        collisions=n_coll,
+        collision_overflow=jnp.any(overflow),
     )
 
 
@@ -416,6 +494,8 @@ def fit(
         terms={k: pick(v) for k, v in res.terms.items()},
         loss=pick(res.loss),
         init_depth=pick(res.init_depth),
+        collisions=pick(res.collisions),
+        collision_overflow=pick(res.collision_overflow),
         flipped=flipped,
         valid=valid[:p],
     )

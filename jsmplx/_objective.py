@@ -298,20 +298,22 @@ def objective(
     w: StageWeights,
     problem: FitProblem,
     with_collision: bool = False,
+    pairs: Int[Array, "K 2"] | None = None,
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
     """Stage objective (SMPLify-X Eq. (1)) and its weighted terms as aux.
 
     Without collision only the joints are evaluated (the vertex-subset path of
     :mod:`jsmplx._subset`); with collision the full mesh is posed and
-    ``λ_C · E_C`` of the collision module is added (detection carries no gradient). Static:
-    ``with_collision`` and everything static in ``problem``.
+    ``λ_C · E_C`` of the collision module is added on the colliding face ``pairs`` (detected
+    here, without gradient, when ``pairs`` is None). Static: ``with_collision`` and everything
+    static in ``problem``.
     """
     params, pose63 = body_params(problem, v)
     terms = prior_terms(problem, v, pose63, w)
     if with_collision and problem.collision is not None:
         out = forward(problem.model, params)
         joints = out.joints
-        terms["collision"] = w.collision * problem.collision.penalty(out.vertices)
+        terms["collision"] = w.collision * problem.collision.penalty(out.vertices, pairs)
     else:
         joints = forward_joints(problem.joints, params)
         terms["collision"] = jnp.zeros((), joints.dtype)

@@ -1,0 +1,261 @@
+"""The procedural body (jsmplx.synthetic): file structure, geometry, rig, determinism, frames."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import jsmplx
+from jsmplx import synthetic
+from jsmplx.synthetic import _build
+from jsmplx.synthetic._spec import JOINT_NAMES, build_design
+
+J = {n: i for i, n in enumerate(JOINT_NAMES)}
+HEAD_PARTS = [J["head"], J["jaw"], J["left_eye"], J["right_eye"]]
+
+
+@pytest.fixture(scope="session")
+def cache(tmp_path_factory) -> pathlib.Path:
+    """A private cache folder (via $JSMPLX_CACHE) holding one generation for the session."""
+    root = tmp_path_factory.mktemp("jsmplx_cache")
+    old = os.environ.get("JSMPLX_CACHE")
+    os.environ["JSMPLX_CACHE"] = str(root)
+    synthetic.model_path()
+    yield root
+    if old is None:
+        os.environ.pop("JSMPLX_CACHE", None)
+    else:
+        os.environ["JSMPLX_CACHE"] = old
+
+
+@pytest.fixture(scope="session")
+def raw(cache) -> dict[str, np.ndarray]:
+    with np.load(synthetic.model_path(), allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}
+
+
+@pytest.fixture(scope="session")
+def mesh(raw) -> trimesh.Trimesh:
+    return trimesh.Trimesh(raw["v_template"], raw["f"].astype(np.int64), process=False)
+
+
+def test_file_layout_and_cache(cache, raw):
+    path = synthetic.model_path()
+    assert path == cache / "models" / "smplx" / "SMPLX_NEUTRAL.npz"
+    assert path.stat().st_size < 5e6
+    nv, nf = raw["v_template"].shape[0], raw["f"].shape[0]
+    assert 9000 <= nv <= 12000 and 19000 <= nf <= 22000
+    assert raw["shapedirs"].shape == (nv, 3, 20)
+    assert raw["posedirs"].shape == (nv, 3, 486) and not raw["posedirs"].any()
+    assert raw["J_regressor"].shape == (55, nv) and raw["weights"].shape == (nv, 55)
+    assert raw["kintree_table"].shape == (2, 55) and raw["kintree_table"][0, 0] == 4294967295
+    assert raw["lmk_faces_idx"].shape == (51,) and raw["lmk_bary_coords"].shape == (51, 3)
+    assert raw["dynamic_lmk_faces_idx"].shape == (79, 17)
+    assert raw["dynamic_lmk_bary_coords"].shape == (79, 17, 3)
+    assert raw["vertex_joint_ids"].shape == (21,) and raw["face_parts"].shape == (nf,)
+    assert str(raw["generator_version"]) == synthetic.GENERATOR_VERSION
+    mtime = path.stat().st_mtime_ns
+    assert synthetic.model_path() == path and path.stat().st_mtime_ns == mtime  # re-used
+
+
+def test_stale_version_is_not_current(cache, tmp_path):
+    arrays = dict(np.load(synthetic.model_path(), allow_pickle=False))
+    arrays["generator_version"] = np.array("0-old")
+    stale = tmp_path / "SMPLX_NEUTRAL.npz"
+    _build._write_atomic(stale, arrays)
+    assert not _build._current(stale) and _build._current(synthetic.model_path())
+    with pytest.raises(ValueError):
+        synthetic.model_path(gender="female")
+
+
+def test_loads_and_runs_forward(cache, raw):
+    model = jsmplx.load_model(synthetic.model_path(), use_face_contour=True, dtype=jnp.float64)
+    assert model.kind == "smplx" and model.num_betas == 10 and model.num_expression_coeffs == 10
+    np.testing.assert_array_equal(np.asarray(model.vertex_joint_ids), raw["vertex_joint_ids"])
+    out = jsmplx.forward(model, jsmplx.SMPLXParams())
+    assert out.joints.shape == (144, 3) and np.isfinite(np.asarray(out.vertices)).all()
+    for layout, nj in (("smplh", 52), ("smpl", 24)):
+        m = jsmplx.load_model(synthetic.model_path(layout), model_type=layout)
+        assert m.kind == layout and len(m.parents) == nj
+        o = jsmplx.forward(m, jsmplx.SMPLXParams())
+        assert o.joints.shape == (nj + 21, 3)
+
+
+def test_mesh_is_closed_manifold(mesh):
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert len(mesh.split(only_watertight=False)) == 1
+    assert mesh.volume > 0.04  # outward normals, an adult's volume (m³)
+    assert mesh.euler_number == 2  # genus 0
+    height = np.ptp(mesh.vertices[:, 1])
+    assert 1.65 < height < 1.75
+
+
+def test_regressor_reproduces_skeleton(raw):
+    reg, v = raw["J_regressor"], raw["v_template"]
+    assert (reg >= 0).all()
+    np.testing.assert_allclose(reg.sum(1), 1.0, atol=1e-12)
+    err = np.linalg.norm(reg @ v - build_design().joints, axis=1)
+    assert err.max() < 1e-3
+
+
+def test_skinning_weights(raw, mesh):
+    w = raw["weights"]
+    assert (w >= 0).all() and ((w > 0).sum(1) <= 4).all()
+    np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-12)
+    assert (w.max(0) > 0.5).sum() >= 50  # nearly every joint drives some vertices
+    e = mesh.edges_unique
+    jump = np.abs(w[e[:, 0]] - w[e[:, 1]]).sum(1)
+    # smooth across joints: blends span several edges (finger edges are ~ the 8 mm fade length)
+    assert np.median(jump) < 0.1 and np.quantile(jump, 0.9) < 0.4 and np.quantile(jump, 0.99) < 1.0
+    parts = raw["face_parts"]
+    assert parts.min() >= 0 and parts.max() < 55
+    left_hand = np.isin(parts, [J["left_wrist"], *range(25, 40)])
+    assert (mesh.triangles_center[left_hand][:, 0] > 0.6).all()
+
+
+def test_landmarks_on_the_head(raw, mesh):
+    parts = raw["face_parts"]
+    assert np.isin(parts[raw["lmk_faces_idx"]], HEAD_PARTS).all()
+    tri = mesh.vertices[mesh.faces[raw["lmk_faces_idx"]]]
+    pts = np.einsum("nk,nkd->nd", raw["lmk_bary_coords"], tri)
+    np.testing.assert_allclose(raw["lmk_bary_coords"].sum(1), 1.0)
+    assert (pts[:, 1] > build_design().joint("neck")[1]).all() and (pts[:, 2] > 0.05).all()
+    # brows above eyes above nose base above mouth; right side (OpenPose 17..21) at −x
+    assert pts[0:10, 1].min() > pts[19:31, 1].max() > pts[14:19, 1].max() > pts[31:, 1].max()
+    assert (pts[0:5, 0] < 0).all() and (pts[5:10, 0] > 0).all()
+
+
+def test_contour_moves_with_yaw(raw, mesh):
+    tri = mesh.vertices[mesh.faces[raw["dynamic_lmk_faces_idx"]]]
+    pts = np.einsum("rkc,rkcd->rkd", raw["dynamic_lmk_bary_coords"], tri)  # (79, 17, 3)
+    jaw_line_parts = [*HEAD_PARTS, J["neck"]]  # the jaw line borders the neck
+    assert np.isin(raw["face_parts"][raw["dynamic_lmk_faces_idx"]], jaw_line_parts).all()
+    assert pts[0, 8, 1] < pts[0, 0, 1]  # chin below the ear-level end
+    assert pts[0, 0, 0] < 0 < pts[0, 16, 0]  # point 0 on the subject's right
+    moved = np.linalg.norm(pts[39] - pts[0], axis=1)
+    assert np.median(moved) > 0.005
+    assert len({tuple(r) for r in raw["dynamic_lmk_faces_idx"][:40]}) > 5
+    mirror = np.linalg.norm(pts[39, :, 0] + pts[78, ::-1, 0])  # ±39° rows are mirror images
+    assert mirror < 0.02 * 17
+
+
+def test_hand_pca(raw):
+    for side in "lr":
+        c = raw[f"hands_components{side}"]
+        np.testing.assert_allclose(c @ c.T, np.eye(45), atol=1e-10)
+        assert raw[f"hands_mean{side}"].shape == (45,)
+    # first component is a curl: the left-hand knuckle joints flex about −z (towards the palm)
+    c0 = raw["hands_componentsl"][0].reshape(15, 3)
+    assert abs(c0[:12, 2].sum()) > 0.5 * np.abs(c0[:12]).sum()
+    mirror = np.tile([1.0, -1.0, -1.0], 15)
+    np.testing.assert_allclose(raw["hands_componentsr"], raw["hands_componentsl"] * mirror)
+
+
+def test_shape_and_expression_directions(raw, cache):
+    b = raw["shapedirs"][:, :, :10].reshape(-1, 10)
+    g = b.T @ b
+    np.testing.assert_allclose(g - np.diag(np.diag(g)), 0.0, atol=1e-9 * g.max())
+    assert np.all(np.diff(np.diag(g)) <= 0)  # ordered by variance
+    model = jsmplx.load_model(synthetic.model_path(), dtype=jnp.float64)
+    tall = synthetic.trait_betas(stature=1.0)
+    v0 = jsmplx.forward(model, jsmplx.SMPLXParams()).vertices
+    v1 = jsmplx.forward(model, jsmplx.SMPLXParams(betas=jnp.asarray(tall))).vertices
+    dh = np.ptp(np.asarray(v1)[:, 1]) - np.ptp(np.asarray(v0)[:, 1])
+    assert 0.05 < dh < 0.09  # one standard deviation of stature, 7 cm
+    e = raw["shapedirs"][:, :, 10:]
+    labels = raw["weights"].argmax(1)
+    off_face = ~np.isin(labels, HEAD_PARTS)
+    assert np.abs(e[off_face]).max() == 0.0
+    assert (np.abs(e).max(axis=(0, 1)) > 1e-3).all()  # every expression moves the face ≥ 1 mm
+    ge = e.reshape(-1, 10).T @ e.reshape(-1, 10)
+    np.testing.assert_allclose(ge - np.diag(np.diag(ge)), 0.0, atol=1e-9 * ge.max())
+
+
+def test_vertex_joints_at_extremities(raw):
+    v, ids = raw["v_template"], raw["vertex_joint_ids"]
+    d = build_design()
+    p = v[ids]
+    head = np.isin(raw["weights"].argmax(1), HEAD_PARTS)
+    assert p[0, 2] >= v[head, 2].max() - 1e-9  # nose tip is the most forward head point
+    for k, eye in ((1, "right_eye"), (2, "left_eye")):
+        assert np.linalg.norm(p[k] - d.joint(eye)) < 0.02
+    assert p[3, 0] < -0.07 and p[4, 0] > 0.07  # ears
+    for base, side in ((5, "left"), (8, "right")):
+        ankle = d.joint(f"{side}_ankle")
+        assert p[base, 2] > ankle[2] + 0.12 and p[base + 1, 2] > ankle[2] + 0.08  # toes
+        assert p[base + 2, 2] < ankle[2] - 0.03 and p[base + 2, 1] < ankle[1]  # heel
+        assert abs(p[base, 0]) < abs(p[base + 1, 0])  # big toe medial to the small toe
+    left_tips, right_tips = p[11:16], p[16:21]
+    assert (left_tips[1:, 0] > d.joint("left_index3")[0]).all()
+    assert (right_tips[1:, 0] < d.joint("right_index3")[0]).all()
+    for tip, name in zip(left_tips, ("thumb", "index", "middle", "ring", "pinky"), strict=True):
+        assert np.linalg.norm(tip - d.points[f"left_{name}_tip"]) < 0.012
+
+
+def test_generation_is_deterministic(raw):
+    again = _build.generate_arrays()
+    for key in ("v_template", "f", "weights", "J_regressor", "shapedirs", "hands_componentsl",
+                "lmk_faces_idx", "lmk_bary_coords", "dynamic_lmk_faces_idx", "vertex_joint_ids",
+                "face_parts"):  # fmt: skip
+        np.testing.assert_array_equal(again[key], raw[key], err_msg=key)
+
+
+def test_frames_reproject_exactly(cache, tmp_path):
+    frames = synthetic.make_frames(2, seed=3, persons=2, image_size=(320, 240))
+    root = synthetic.write_frames(frames, tmp_path)
+    from jsmplx import openpose
+    from jsmplx.synthetic._frames import project
+
+    for fr in frames:
+        assert (root / "images" / f"{fr.name}.png").is_file()
+        data = json.loads((root / "keypoints" / f"{fr.name}_keypoints.json").read_text())
+        gt = dict(np.load(root / "ground_truth" / f"{fr.name}.npz"))
+        assert len(data["people"]) == 2 and gt["joints"].shape == (2, 144, 3)
+        f, c = float(gt["focal_length"]), gt["camera_center"]
+        m = openpose.model_joint_map("smplx", use_face_contour=True)
+        for p, person in enumerate(data["people"]):
+            kp = {k: np.array(person[k]).reshape(-1, 3) for k in (
+                "pose_keypoints_2d", "hand_left_keypoints_2d", "hand_right_keypoints_2d",
+                "face_keypoints_2d")}  # fmt: skip
+            assert kp["face_keypoints_2d"].shape == (70, 3)
+            xy = project(gt["joints"][p][m], f, c)
+            want = {
+                "pose_keypoints_2d": xy[:25], "hand_left_keypoints_2d": xy[25:46],
+                "hand_right_keypoints_2d": xy[46:67],
+                "face_keypoints_2d": np.concatenate([xy[118:135], xy[67:118]]),
+            }  # fmt: skip
+            for k, w in want.items():
+                got = kp[k][: len(w)]
+                vis = got[:, 2] > 0
+                assert vis.mean() > 0.9
+                np.testing.assert_array_equal(got[vis, :2], w[vis])
+    img = frames[0].image
+    assert img.shape == (240, 320, 3) and img.std() > 5
+
+
+def test_frames_noise_drop_occlusion(cache):
+    frames = synthetic.make_frames(
+        3,
+        seed=5,
+        noise_px=2.0,
+        confidence=(0.3, 0.9),
+        drop_prob=0.2,
+        occlusion_prob=1.0,
+        render=False,
+        image_size=(256, 256),
+    )
+    for fr in frames:
+        kp = np.array(fr.keypoints["people"][0]["pose_keypoints_2d"]).reshape(-1, 3)
+        conf = kp[:, 2]
+        assert ((conf == 0) | ((conf >= 0.3) & (conf <= 0.9))).all()
+        assert (kp[conf == 0, :2] == 0).all()
+    allc = np.concatenate(
+        [np.array(fr.keypoints["people"][0]["hand_left_keypoints_2d"])[2::3] for fr in frames]
+    )
+    assert 0.05 < (allc == 0).mean() < 0.9
