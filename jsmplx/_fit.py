@@ -36,6 +36,7 @@ from ._objective import (
     default_schedule,
     make_problem,
     objective,
+    pair_mesh,
     stage,
 )
 from ._rotations import matrix_to_axis_angle, rodrigues
@@ -77,7 +78,7 @@ class FitOptions:
     flip_threshold: float = 25.0
     use_collision: bool = True
     collision_start: int | None = None
-    collision_every: int = 10
+    collision_every: int = 30
 
     def for_schedule(self, schedule: StageWeights) -> FitOptions:
         """These options with ``collision_start`` set to the first stage of ``schedule`` whose
@@ -90,7 +91,8 @@ class FitOptions:
 class SelfCollision(eqx.Module):
     """The collision term's set-up: faces, face parts, part parents and capacities.
 
-    ``max_collisions`` pairs are kept per mesh; ``node_capacity``, ``max_pairs`` and
+    ``max_collisions`` pairs are kept per mesh and ``max_vertices`` distinct corner vertices
+    are posed for their penalty (:func:`jsmplx._objective.pair_mesh`); ``node_capacity``, ``max_pairs`` and
     ``max_candidates`` size the traversal buffers of :func:`jsmplx.collision.find_collisions`
     (tuned on the official face count, see ``benchmarks/RESULTS.md``); ``margin`` also reports
     pairs closer than it. Overflow of any buffer is reported by :meth:`detect`.
@@ -99,10 +101,11 @@ class SelfCollision(eqx.Module):
     faces: Array
     face_parts: Array
     part_parents: Array
-    max_collisions: int = eqx.field(static=True, default=1024)
+    max_collisions: int = eqx.field(static=True, default=256)
     sigma: float = eqx.field(static=True, default=1e-4)
     penalize_outside: bool = eqx.field(static=True, default=True)
     margin: float = eqx.field(static=True, default=0.0)
+    max_vertices: int = eqx.field(static=True, default=512)
     node_capacity: int = eqx.field(static=True, default=12)
     max_pairs: int | None = eqx.field(static=True, default=16384)
     max_candidates: int | None = eqx.field(static=True, default=4096)
@@ -158,7 +161,8 @@ class SelfCollision(eqx.Module):
 def self_collision(
     model: SMPLXModel,
     *,
-    max_collisions: int = 1024,
+    max_collisions: int = 256,
+    max_vertices: int = 512,
     sigma: float = 1e-4,
     penalize_outside: bool = True,
     margin: float = 0.0,
@@ -179,6 +183,7 @@ def self_collision(
         face_parts=jnp.asarray(parts, jnp.int32),
         part_parents=jnp.asarray(parents, jnp.int32),
         max_collisions=max_collisions,
+        max_vertices=max_vertices,
         sigma=sigma,
         penalize_outside=penalize_outside,
         margin=margin,
@@ -297,18 +302,23 @@ def _fit_one(
             return y, (start, st.value, st.num_steps, st.aux, jnp.zeros((), bool))
 
         def colliding(v, w):
-            fn = lambda y, pairs: objective(y, data, w, problem, True, pairs)  # noqa: E731
+            fn = lambda y, pm: objective(y, data, w, problem, True, pm)  # noqa: E731
             every = max(1, min(opts.collision_every, opts.max_iters))
             blocks = -(-opts.max_iters // every)
+            coll = problem.collision
+
+            def detect(v):
+                params, _ = body_params(problem, v)
+                pairs, _, overflow = coll.detect(forward(problem.model, params).vertices)
+                pm = pair_mesh(problem.model, pairs, coll.max_vertices)
+                return pm, overflow | pm.overflow
 
             def block(v, _):
-                params, _ = body_params(problem, v)
-                pairs, _, overflow = problem.collision.detect(forward(problem.model, params).vertices)
-                y, st = solve(fn, v, pairs, every)
+                pm, overflow = detect(v)
+                y, st = solve(fn, v, pm, every)
                 return y, (st.value, st.num_steps, st.aux, overflow)
 
-            params, _ = body_params(problem, v)
-            start, _ = fn(v, problem.collision.detect(forward(problem.model, params).vertices)[0])
+            start, _ = fn(v, detect(v)[0])
             y, (vals, steps, aux, ovf) = jax.lax.scan(block, v, None, length=blocks)
             last = jax.tree_util.tree_map(lambda x: x[-1], aux)
             return y, (start, vals[-1], jnp.sum(steps), last, jnp.any(ovf))

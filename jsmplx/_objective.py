@@ -22,9 +22,19 @@ from jaxtyping import Array, Bool, Float, Int
 from . import openpose, priors
 from . import vposer as _vposer
 from ._camera import CAMERA_INIT_TARGETS, project
+from .collision import penetration_penalty as _penalty
 from ._forward import SMPLXParams, forward
 from ._model import SMPLXModel
-from ._subset import JointsModel, forward_joints, joints_model
+from ._subset import (
+    JointsModel,
+    VertexSubset,
+    forward_joints,
+    gather_vertices,
+    joints_from_state,
+    joints_model,
+    pose_state,
+    pose_subset,
+)
 
 __all__ = [
     "StageWeights",
@@ -41,6 +51,8 @@ __all__ = [
     "data_term",
     "objective",
     "camera_objective",
+    "PairMesh",
+    "pair_mesh",
 ]
 
 # The published 5-stage schedule (REFERENCE §6).
@@ -292,31 +304,77 @@ def prior_terms(problem: FitProblem, v: FitVariables, pose63: Array, w: StageWei
     }
 
 
+class PairMesh(eqx.Module):
+    """The vertices of the colliding triangles only: a gathered :class:`VertexSubset` of at most
+    ``M`` vertices, the corners of each pair's two triangles as local indices, and the pairs
+    as indices into those ``2K`` triangles (-1 for padding or dropped pairs)."""
+
+    vertices: VertexSubset
+    triangles: Int[Array, "K2 3"]
+    pairs: Int[Array, "K 2"]
+    overflow: Array
+
+
+def pair_mesh(model: SMPLXModel, pairs: Int[Array, "K 2"], max_vertices: int) -> PairMesh:
+    """Gather the per-vertex arrays of the corners of the face ``pairs`` (traceable).
+
+    The distinct corner vertices are found by a sort (ranks of first occurrences); pairs whose
+    corners do not fit in ``max_vertices`` are dropped and ``overflow`` is set.
+    """
+    k = pairs.shape[0]
+    live = jnp.all(pairs >= 0, -1)
+    corners = model.faces[jnp.where(live[:, None], pairs, 0)]  # (K, 2, 3)
+    ids = jnp.where(live[:, None, None], corners, -1).reshape(-1)
+    order = jnp.argsort(ids)
+    srt = ids[order]
+    first = jnp.concatenate([jnp.ones((1,), bool), srt[1:] != srt[:-1]])
+    rank = jnp.cumsum(first) - 1
+    inv = jnp.zeros_like(ids).at[order].set(rank).reshape(k, 2, 3)
+    uniq = jnp.zeros((max_vertices,), ids.dtype).at[jnp.where(first, rank, max_vertices)].set(
+        srt, mode="drop"
+    )
+    fits = jnp.all(inv < max_vertices, axis=(1, 2))
+    ok = live & fits
+    local = jnp.minimum(inv, max_vertices - 1)
+    tri = jnp.concatenate([local[:, 0], local[:, 1]], axis=0)
+    ar = jnp.arange(k, dtype=pairs.dtype)
+    lp = jnp.where(ok[:, None], jnp.stack([ar, ar + k], -1), -1)
+    return PairMesh(
+        vertices=gather_vertices(model, jnp.maximum(uniq, 0)),
+        triangles=tri,
+        pairs=lp,
+        overflow=jnp.any(live & ~fits),
+    )
+
+
 def objective(
     v: FitVariables,
     data: FrameData,
     w: StageWeights,
     problem: FitProblem,
     with_collision: bool = False,
-    pairs: Int[Array, "K 2"] | None = None,
+    pairs: PairMesh | None = None,
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
     """Stage objective (SMPLify-X Eq. (1)) and its weighted terms as aux.
 
-    Without collision only the joints are evaluated (the vertex-subset path of
-    :mod:`jsmplx._subset`); with collision the full mesh is posed and
-    ``λ_C · E_C`` of the collision module is added on the colliding face ``pairs`` (detected
-    here, without gradient, when ``pairs`` is None). Static: ``with_collision`` and everything
-    static in ``problem``.
+    The joints come from the vertex-subset path of :mod:`jsmplx._subset`. With collision,
+    ``λ_C · E_C`` is added: on the triangles of a :class:`PairMesh` (only their vertices are
+    posed) when ``pairs`` is given, else on the full posed mesh with pairs detected here
+    (without gradient). Static: ``with_collision`` and everything static in ``problem``.
     """
     params, pose63 = body_params(problem, v)
     terms = prior_terms(problem, v, pose63, w)
+    state = pose_state(problem.joints, params)
+    joints = joints_from_state(problem.joints, state, pose_subset(state, problem.joints.vertices))
+    terms["collision"] = jnp.zeros((), joints.dtype)
     if with_collision and problem.collision is not None:
-        out = forward(problem.model, params)
-        joints = out.joints
-        terms["collision"] = w.collision * problem.collision.penalty(out.vertices, pairs)
-    else:
-        joints = forward_joints(problem.joints, params)
-        terms["collision"] = jnp.zeros((), joints.dtype)
+        coll = problem.collision
+        if pairs is None:
+            e_c = coll.penalty(forward(problem.model, params).vertices)
+        else:
+            tris = pose_subset(state, pairs.vertices)[pairs.triangles]
+            e_c = _penalty(tris, pairs.pairs, coll.sigma, coll.penalize_outside)
+        terms["collision"] = w.collision * e_c
     terms["data"] = data_term(problem, joints, data, w)
     total = sum(terms.values())
     return total, terms

@@ -1,10 +1,11 @@
-"""Evaluate only the vertices the keypoint objective reads.
+"""Evaluate only the vertices an objective reads.
 
 The data term needs the skeleton joints, the 21 vertex joints and the face landmarks: a few
 hundred vertices of the 10,475. Rest joints are linear in the blend-shape coefficients, so
 ``J(β, ψ) = J_reg·T + (J_reg·S)·[β, ψ]`` is precomputed; pose correctives and skinning are then
-evaluated for the gathered vertex subset only (rows of ``posedirs``, ``shapedirs`` and
-``weights`` fixed when the subset is built). The result equals ``forward(...).joints``.
+evaluated for a gathered vertex subset only (rows of ``posedirs``, ``shapedirs`` and
+``weights``). The result equals ``forward(...).joints``. The collision stages use the same
+machinery for the vertices of the colliding triangles.
 """
 
 from __future__ import annotations
@@ -25,26 +26,53 @@ from ._forward import (
 from ._model import SMPLXModel
 from ._rotations import rodrigues
 
-__all__ = ["JointsModel", "joints_model", "forward_joints"]
+__all__ = [
+    "VertexSubset",
+    "gather_vertices",
+    "JointsModel",
+    "joints_model",
+    "PoseState",
+    "pose_state",
+    "pose_subset",
+    "joints_from_state",
+    "forward_joints",
+]
 
 
-class JointsModel(eqx.Module):
-    """The part of an :class:`SMPLXModel` that the output joints depend on (``M`` vertices)."""
+class VertexSubset(eqx.Module):
+    """Rows of the model's per-vertex arrays for ``M`` chosen vertices."""
 
-    model: SMPLXModel  # the hand components, pose mean and static counts are read from it
-    j_template: Float[Array, "J 3"]
-    j_shapedirs: Float[Array, "J 3 S"]
     v_template: Float[Array, "M 3"]
     shapedirs: Float[Array, "M 3 S"]
     posedirs: Float[Array, "P M3"]
     lbs_weights: Float[Array, "M J"]
+
+
+def gather_vertices(model: SMPLXModel, ids: Int[Array, " M"]) -> VertexSubset:
+    """The per-vertex arrays of ``model`` at vertex ``ids`` (traceable: ids may be traced)."""
+    cols = (3 * ids[:, None] + jnp.arange(3)).reshape(-1)
+    return VertexSubset(
+        v_template=model.v_template[ids],
+        shapedirs=model.shapedirs[ids],
+        posedirs=jnp.take(model.posedirs, cols, axis=1),
+        lbs_weights=model.lbs_weights[ids],
+    )
+
+
+class JointsModel(eqx.Module):
+    """The part of an :class:`SMPLXModel` that the output joints depend on."""
+
+    model: SMPLXModel  # hand components, pose mean and static counts are read from it
+    j_template: Float[Array, "J 3"]
+    j_shapedirs: Float[Array, "J 3 S"]
+    vertices: VertexSubset
     vertex_joint_idx: Int[Array, " 21"]
     lmk_corner_idx: Int[Array, "L 3"]
     dynamic_corner_idx: Int[Array, "79 17 3"]
 
 
 def joints_model(model: SMPLXModel) -> JointsModel:
-    """Build the vertex subset of ``model`` (numpy, outside ``jit``; once per model)."""
+    """Build the joint-vertex subset of ``model`` (numpy, outside ``jit``; once per model)."""
     faces = np.asarray(model.faces)
     need = [np.asarray(model.vertex_joint_ids)]
     lmk = faces[np.asarray(model.lmk_faces_idx)].reshape(-1, 3)
@@ -53,34 +81,36 @@ def joints_model(model: SMPLXModel) -> JointsModel:
     if dyn is not None:
         need.append(dyn.reshape(-1))
     subset = np.unique(np.concatenate(need))
-    pos = {int(v): k for k, v in enumerate(subset)}
-    remap = np.vectorize(lambda v: pos[int(v)], otypes=[np.int32])
-
-    v3 = np.stack([3 * subset, 3 * subset + 1, 3 * subset + 2], axis=1).reshape(-1)
-    j_template = model.j_regressor @ model.v_template
-    j_shapedirs = jnp.einsum("jv,vks->jks", model.j_regressor, model.shapedirs)
+    lookup = np.zeros(model.num_vertices, np.int32)
+    lookup[subset] = np.arange(subset.size, dtype=np.int32)
     return JointsModel(
         model=model,
-        j_template=j_template,
-        j_shapedirs=j_shapedirs,
-        v_template=model.v_template[subset],
-        shapedirs=model.shapedirs[subset],
-        posedirs=model.posedirs[:, v3],
-        lbs_weights=model.lbs_weights[subset],
-        vertex_joint_idx=jnp.asarray(remap(np.asarray(model.vertex_joint_ids))),
-        lmk_corner_idx=jnp.asarray(remap(lmk) if lmk.size else np.zeros((0, 3), np.int32)),
+        j_template=model.j_regressor @ model.v_template,
+        j_shapedirs=jnp.einsum("jv,vks->jks", model.j_regressor, model.shapedirs),
+        vertices=gather_vertices(model, jnp.asarray(subset, jnp.int32)),
+        vertex_joint_idx=jnp.asarray(lookup[np.asarray(model.vertex_joint_ids)]),
+        lmk_corner_idx=jnp.asarray(lookup[lmk]),
         dynamic_corner_idx=jnp.asarray(
-            remap(dyn) if dyn is not None else np.zeros((79, 17, 3), np.int32)
+            lookup[dyn] if dyn is not None else np.zeros((79, 17, 3), np.int32)
         ),
     )
 
 
-def forward_joints(jm: JointsModel, params: SMPLXParams) -> Float[Array, "N 3"]:
-    """``forward(model, params).joints`` evaluated on the vertex subset only.
+class PoseState(eqx.Module):
+    """What every vertex of a posed body shares: the pose vector, blend coefficients, pose
+    feature, skinning transforms, posed joints and translation."""
 
-    Same steps as :func:`jsmplx.forward` (REFERENCE §3), with the rest joints taken from the
-    precomputed linear map and the correctives and skinning restricted to the subset.
-    """
+    pose: Float[Array, " P3"]
+    coeffs: Float[Array, " S"]
+    feature: Float[Array, " F"]
+    joints: Float[Array, "J 3"]
+    transforms: Float[Array, "J 3 4"]
+    transl: Float[Array, " 3"]
+
+
+def pose_state(jm: JointsModel, params: SMPLXParams) -> PoseState:
+    """Steps 1 and 3–5 of the forward pass without the mesh: rest joints from the precomputed
+    linear map ``J_reg·(T + S·c)``, rotations, pose feature and the kinematic chain."""
     model = jm.model
     dt = model.v_template.dtype
     pose = full_pose(model, params)
@@ -89,21 +119,34 @@ def forward_joints(jm: JointsModel, params: SMPLXParams) -> Float[Array, "N 3"]:
         coeffs.append(_field(params.expression, model.num_expression_coeffs, dt, "expression"))
     c = jnp.concatenate(coeffs)
     rest_joints = jm.j_template + jnp.einsum("jks,s->jk", jm.j_shapedirs, c)
-    v_shaped = jm.v_template + jnp.einsum("vks,s->vk", jm.shapedirs, c)
     rots = rodrigues(pose.reshape(-1, 3))
-    feat = (rots[1:] - jnp.eye(3, dtype=dt)).reshape(-1)
-    v_posed = v_shaped + (feat @ jm.posedirs).reshape(-1, 3)
+    feature = (rots[1:] - jnp.eye(3, dtype=dt)).reshape(-1)
     joints, transforms = rigid_transforms(rots, rest_joints, model.parents)
-    verts = skin(jm.lbs_weights, transforms, v_posed)
-    out = [joints, verts[jm.vertex_joint_idx]]
+    transl = _field(params.transl, 3, dt, "transl")
+    return PoseState(pose, c, feature, joints, transforms, transl)
+
+
+def pose_subset(state: PoseState, sub: VertexSubset) -> Float[Array, "M 3"]:
+    """Steps 2, 4 (correctives), 5 (skinning) and 8 for the subset's vertices only."""
+    v_shaped = sub.v_template + jnp.einsum("vks,s->vk", sub.shapedirs, state.coeffs)
+    v_posed = v_shaped + (state.feature @ sub.posedirs).reshape(-1, 3)
+    return skin(sub.lbs_weights, state.transforms, v_posed) + state.transl
+
+
+def joints_from_state(jm: JointsModel, state: PoseState, verts: Float[Array, "M 3"]) -> Array:
+    """Output joints (REFERENCE §2 order) from the pose state and the posed subset vertices."""
+    model = jm.model
+    out = [state.joints + state.transl, verts[jm.vertex_joint_idx]]
     if model.kind == "smplx":
         out.append(jnp.einsum("lcd,lc->ld", verts[jm.lmk_corner_idx], model.lmk_bary_coords))
         if model.use_face_contour:
-            row = dynamic_contour_rows(pose)
-            out.append(
-                jnp.einsum(
-                    "lcd,lc->ld", verts[jm.dynamic_corner_idx[row]], model.dynamic_lmk_bary_coords[row]
-                )
-            )
-    t = _field(params.transl, 3, dt, "transl")
-    return jnp.concatenate(out, axis=0) + t
+            row = dynamic_contour_rows(state.pose)
+            corners = verts[jm.dynamic_corner_idx[row]]
+            out.append(jnp.einsum("lcd,lc->ld", corners, model.dynamic_lmk_bary_coords[row]))
+    return jnp.concatenate(out, axis=0)
+
+
+def forward_joints(jm: JointsModel, params: SMPLXParams) -> Float[Array, "N 3"]:
+    """``forward(model, params).joints`` evaluated on the joint-vertex subset only."""
+    state = pose_state(jm, params)
+    return joints_from_state(jm, state, pose_subset(state, jm.vertices))

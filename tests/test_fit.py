@@ -124,7 +124,7 @@ def test_subset_path_equals_full_forward(golden):
         sub = jax.vmap(forward_joints, in_axes=(None, 0))(jm, p)
         full = jax.vmap(jsmplx.forward, in_axes=(None, 0))(m, p).joints
         np.testing.assert_allclose(sub, full, atol=2e-6)
-        assert jm.v_template.shape[0] < m.num_vertices
+        assert jm.vertices.v_template.shape[0] < m.num_vertices
 
 
 def test_gmof_and_depth_guess():
