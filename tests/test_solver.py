@@ -1,0 +1,330 @@
+"""Tests of the solver driver: strong-Wolfe search, L-BFGS on known optima, vmap/jit safety."""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+from jsmplx._solver import (
+    METHODS,
+    IterationBudget,
+    StrongWolfe,
+    StrongWolfeLBFGS,
+    minimize,
+)
+
+C1, C2 = 1e-4, 0.9
+
+
+def rosenbrock(y: jax.Array, args: object = None) -> jax.Array:
+    """Extended Rosenbrock function; minimum 0 at (1, …, 1)."""
+    del args
+    return jnp.sum(100.0 * (y[1:] - y[:-1] ** 2) ** 2 + (1.0 - y[:-1]) ** 2)
+
+
+def rosen_start(n: int) -> jax.Array:
+    """The classical start (−1.2, 1, −1.2, 1, …)."""
+    return jnp.full(n, -1.2).at[1::2].set(1.0)
+
+
+def _vdot(a: object, b: object) -> jax.Array:
+    return sum(jnp.vdot(x, z) for x, z in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
+# ---------------------------------------------------------------------------------------------
+# The search state machine, driven by hand on 1-D line functions φ(α) (p = +1, y = α).
+# Test functions 1-3 of Moré & Thuente (1994), a badly scaled quadratic, and a steep cubic.
+# ---------------------------------------------------------------------------------------------
+
+
+def _mt1(a: jax.Array) -> jax.Array:
+    return -a / (a**2 + 2.0)
+
+
+def _mt2(a: jax.Array) -> jax.Array:
+    return (a + 0.004) ** 5 - 2.0 * (a + 0.004) ** 4
+
+
+def _mt3(a: jax.Array) -> jax.Array:
+    beta, ell = 0.01, 39.0
+    phi0 = jnp.where(
+        a <= 1.0 - beta,
+        1.0 - a,
+        jnp.where(a >= 1.0 + beta, a - 1.0, (a - 1.0) ** 2 / (2.0 * beta) + beta / 2.0),
+    )
+    return phi0 + 2.0 * (1.0 - beta) / (ell * math.pi) * jnp.sin(ell * math.pi / 2.0 * a)
+
+
+def _quad(a: jax.Array) -> jax.Array:
+    return 1e6 * (a - 3.0) ** 2
+
+
+def _cubic(a: jax.Array) -> jax.Array:
+    return a**3 - 50.0 * a
+
+
+LINE_FUNCTIONS = {"mt1": _mt1, "mt2": _mt2, "mt3": _mt3, "quad": _quad, "cubic": _cubic}
+
+
+def _run_line_search(phi, alpha0: float) -> tuple[float, int, bool]:
+    """Drive ``StrongWolfe.step`` from ``y = 0`` until it accepts; return (α, trials, wolfe)."""
+    search = StrongWolfe(c1=C1, c2=C2)
+    val_grad = jax.value_and_grad(lambda v: phi(v[0]))
+    y = jnp.zeros(1)
+    f0, g0 = val_grad(y)
+    f_info = optx.FunctionInfo.EvalGrad(f0, g0)
+    state = search.init(y, f_info)
+    state = eqx.tree_at(lambda s: s.alpha, state, jnp.asarray(alpha0))
+    for trial in range(1, search.max_trials + 2):
+        y_eval = y + state.alpha
+        fa, ga = val_grad(y_eval)
+        _, accept, _, new_state = search.step(
+            jnp.array(False), y, y_eval, f_info, optx.FunctionInfo.EvalGrad(fa, ga), state
+        )
+        if bool(accept):
+            return float(state.alpha), trial, bool(new_state.last_accept_wolfe)
+        state = new_state
+    raise AssertionError("the search never accepted")
+
+
+@pytest.mark.parametrize("name", sorted(LINE_FUNCTIONS))
+@pytest.mark.parametrize("alpha0", [1e-3, 1e-1, 1.0, 10.0, 1e3])
+def test_line_search_accepts_strong_wolfe_points(name: str, alpha0: float) -> None:
+    phi = LINE_FUNCTIONS[name]
+    dphi = jax.grad(phi)
+    alpha, trials, wolfe = _run_line_search(phi, alpha0)
+    f0, d0 = phi(jnp.array(0.0)), dphi(jnp.array(0.0))
+    fa, da = phi(jnp.array(alpha)), dphi(jnp.array(alpha))
+    assert float(d0) < 0
+    assert alpha > 0
+    assert float(fa) <= float(f0 + C1 * alpha * d0), "sufficient decrease violated"
+    assert abs(float(da)) <= C2 * abs(float(d0)), "strong curvature violated"
+    assert wolfe
+    assert trials < StrongWolfe().max_trials  # found, not given up
+
+
+def test_line_search_gives_up_on_ascent_direction() -> None:
+    """p uphill (φ'(0) > 0): the search re-evaluates α = 0 and accepts it (a stall)."""
+    search = StrongWolfe()
+    y = jnp.zeros(1)
+    f_info = optx.FunctionInfo.EvalGrad(jnp.array(0.0), jnp.array([1.0]))
+    state = search.init(y, f_info)
+    y_eval = y + 1.0
+    eval_info = optx.FunctionInfo.EvalGrad(jnp.array(1.0), jnp.array([1.0]))
+    alpha, accept, _, state = search.step(jnp.array(False), y, y_eval, f_info, eval_info, state)
+    assert not bool(accept) and float(alpha) == 0.0
+    _, accept, _, state = search.step(jnp.array(False), y, y, f_info, f_info, state)
+    assert bool(accept) and int(state.num_failed) == 1 and not bool(state.last_accept_wolfe)
+
+
+class _RecordingSearch(optx.AbstractSearch):
+    """Wraps a search and records φ(0), φ(α), g(0)·d, g(α)·d of every accepted trial."""
+
+    inner: StrongWolfe
+    sink: list = eqx.field(static=True)
+
+    def init(self, y, f_info_struct):  # noqa: ANN001, ANN201
+        return self.inner.init(y, f_info_struct)
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):  # noqa: ANN001, ANN201
+        out = self.inner.step(first_step, y, y_eval, f_info, f_eval_info, state)
+        d = jax.tree.map(lambda a, b: a - b, y_eval, y)
+        jax.debug.callback(
+            lambda *xs: self.sink.append([np.asarray(x) for x in xs]),
+            out[1] & ~first_step,
+            f_info.f,
+            f_eval_info.f,
+            _vdot(f_info.grad, d),
+            _vdot(f_eval_info.grad, d),
+        )
+        return out
+
+
+@pytest.mark.parametrize("n", [2, 10])
+def test_accepted_steps_satisfy_strong_wolfe_in_full_solve(n: int) -> None:
+    """Inside optx.minimise under jit: every accepted step meets both conditions.
+
+    In terms of d = y_eval − y = α p: f(y+d) ≤ f(y) + c1 ∇f(y)·d and |∇f(y+d)·d| ≤ c2 |∇f(y)·d|.
+    """
+    sink: list = []
+    solver = StrongWolfeLBFGS(rtol=1e-12, atol=1e-10, search=_RecordingSearch(StrongWolfe(), sink))
+    sol = optx.minimise(rosenbrock, solver, rosen_start(n), max_steps=500, throw=False)
+    jax.block_until_ready(sol.value)
+    accepted = [r[1:] for r in sink if r[0]]
+    assert len(accepted) >= 20
+    for f0, fa, g0d, gad in accepted:
+        assert g0d < 0
+        assert fa <= f0 + C1 * g0d + 1e-14 * abs(f0)
+        assert abs(gad) <= C2 * abs(g0d)
+    assert int(sol.state.search_state.num_failed) == 0
+    np.testing.assert_allclose(sol.value, np.ones(n), atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Known optima
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n, budget", [(2, 60), (10, 120)])
+def test_rosenbrock_reaches_optimum(n: int, budget: int) -> None:
+    y, st = minimize(rosenbrock, rosen_start(n), max_steps=budget, rtol=1e-14, atol=1e-10)
+    assert bool(st.converged)
+    assert st.result == optx.RESULTS.successful
+    np.testing.assert_allclose(y, np.ones(n), atol=1e-5)
+    assert float(st.value) < 1e-10
+    _, base = minimize(rosenbrock, rosen_start(n), method="optx_lbfgs", max_steps=budget,
+                       rtol=1e-14, atol=1e-10)
+    print(
+        f"\nRosenbrock {n}-D, budget {budget}: strong-Wolfe L-BFGS f={float(st.value):.3e} "
+        f"({int(st.num_steps)} it, {int(st.num_evals)} evals); optx.LBFGS "
+        f"f={float(base.value):.3e} ({int(base.num_steps)} it, {int(base.num_evals)} evals)"
+    )
+    if n == 2:  # robust: backtracking L-BFGS is still crawling along the valley here
+        assert float(st.value) <= float(base.value)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_solves_rosenbrock_10d(method: str) -> None:
+    y, st = minimize(rosenbrock, rosen_start(10), method=method, max_steps=300,
+                     max_evals=3000, rtol=1e-14, atol=1e-9)
+    np.testing.assert_allclose(y, np.ones(10), atol=1e-4)
+
+
+def test_quadratic_bowl() -> None:
+    """f = ½ (y − c)ᵀ A (y − c) with cond(A) = 1e2 and a rotated eigenbasis; L-BFGS finds c.
+
+    (At cond 1e4 every L-BFGS here, scipy's included, needs hundreds of iterations.)
+    """
+    n = 20
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    a = jnp.asarray(q @ np.diag(np.logspace(0, 2, n)) @ q.T)
+    c = jnp.asarray(rng.normal(size=n))
+
+    def bowl(y: jax.Array, args: tuple) -> jax.Array:
+        a_, c_ = args
+        r = y - c_
+        return 0.5 * r @ a_ @ r
+
+    y, st = minimize(bowl, jnp.zeros(n), (a, c), max_steps=150, rtol=1e-15, atol=1e-8)
+    np.testing.assert_allclose(y, c, atol=1e-7)
+    assert bool(st.converged)
+
+
+def test_pytree_variables_under_jit_with_aux() -> None:
+    """y a dict of arrays, fn with aux, called inside jit; float64 throughout."""
+    target = {"pose": jnp.arange(6.0).reshape(2, 3), "transl": jnp.array([0.1, -2.0, 40.0])}
+    scale = {"pose": jnp.array(1.0), "transl": jnp.array(1e4)}  # badly scaled on purpose
+
+    def loss(y: dict, args: dict) -> tuple[jax.Array, dict]:
+        terms = {k: args[k] * jnp.sum((y[k] - target[k]) ** 2) for k in y}
+        return terms["pose"] + terms["transl"], terms
+
+    y0 = jax.tree.map(jnp.zeros_like, target)
+    y, st = jax.jit(lambda y0, s: minimize(loss, y0, s, max_steps=50))(y0, scale)
+    for k in target:
+        assert y[k].dtype == jnp.float64
+        np.testing.assert_allclose(y[k], target[k], atol=1e-6)
+    assert set(st.aux) == {"pose", "transl"}
+    np.testing.assert_allclose(st.aux["pose"] + st.aux["transl"], st.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# Budget, freezing and vmap
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["strong_wolfe_lbfgs", "optx_lbfgs"])
+def test_iteration_budget_is_exact(method: str) -> None:
+    _, st = minimize(rosenbrock, rosen_start(10), method=method, max_steps=7, max_evals=1000)
+    assert int(st.num_steps) == 7
+    assert not bool(st.converged)
+    assert st.result == optx.RESULTS.successful
+
+
+def test_evaluation_cap_reports_max_steps_reached() -> None:
+    _, st = minimize(rosenbrock, rosen_start(10), max_steps=100, max_evals=10)
+    assert int(st.num_evals) == 10
+    assert st.result == optx.RESULTS.nonlinear_max_steps_reached
+
+
+def test_iteration_budget_wraps_for_optx_minimise() -> None:
+    solver = IterationBudget(StrongWolfeLBFGS(), 5)
+    sol = optx.minimise(rosenbrock, solver, rosen_start(4), max_steps=100)
+    assert int(sol.state.num_accepted_steps) == 6  # y0 counts as the first accept
+
+
+def _scaled_rosen(y: jax.Array, args: tuple) -> jax.Array:
+    """a · Rosenbrock(y − c + 1): optimum at c, value scale a."""
+    a, c = args
+    return a * rosenbrock(y - c + 1.0)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_vmap_equals_per_row_solves(method: str) -> None:
+    """vmap over differently scaled problems equals the per-row solves, step counts included.
+
+    Row 4 starts at its optimum: it stops on y0 (zero gradient) and must stay frozen while
+    the other rows keep iterating inside the same batched while_loop.
+    """
+    a = jnp.array([1e-2, 1.0, 1e2, 1e4, 1.0])
+    c = jnp.stack([jnp.full(4, v) for v in (0.5, 1.0, 2.0, -1.0, 3.0)])
+    y0 = jnp.zeros((5, 4)).at[4].set(c[4])
+
+    def solve(y, a_, c_):  # noqa: ANN001, ANN202
+        return minimize(_scaled_rosen, y, (a_, c_), method=method, max_steps=60)
+
+    yb, sb = jax.jit(jax.vmap(solve))(y0, a, c)
+    for i in range(5):
+        yi, si = solve(y0[i], a[i], c[i])
+        np.testing.assert_allclose(yb[i], yi, rtol=1e-10, atol=1e-10)
+        assert int(sb.num_steps[i]) == int(si.num_steps)
+        assert int(sb.num_evals[i]) == int(si.num_evals)
+        assert bool(sb.converged[i]) == bool(si.converged)
+    np.testing.assert_array_equal(yb[4], y0[4])  # frozen from the start
+    assert int(sb.num_steps[4]) <= 1 < int(jnp.min(sb.num_steps[:4]))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_closure_over_scanned_weights_inside_vmap(method: str) -> None:
+    """The fit's pattern: one minimize per stage in lax.scan, fn closing over the stage's
+    (traced) weight, the whole thing vmapped over frames."""
+    weights = jnp.array([1e4, 1e2, 1.0])
+
+    def fit(c: jax.Array) -> tuple[jax.Array, jax.Array]:
+        def stage(y, w):  # noqa: ANN001, ANN202
+            fn = lambda y_, _: w * jnp.sum((y_ - c) ** 2) + jnp.sum(y_**4)  # noqa: E731
+            y, st = minimize(fn, y, None, method=method, max_steps=40)
+            return y, st.num_steps
+
+        return jax.lax.scan(stage, jnp.zeros(3), weights)
+
+    cs = jnp.array([[1.0, 2.0, 3.0], [0.5, -0.5, 0.0]])
+    yb, nb = jax.jit(jax.vmap(fit))(cs)
+    for i in range(2):
+        yi, ni = fit(cs[i])
+        np.testing.assert_allclose(yb[i], yi, rtol=1e-9, atol=1e-9)
+        if method != "optx_bfgs":
+            np.testing.assert_array_equal(nb[i], ni)
+        else:  # dense batched matmuls round differently (~1e-12), which can move the
+            # Cauchy stopping test by one step; the L-BFGS methods are bit-identical here.
+            assert np.max(np.abs(np.asarray(nb[i]) - np.asarray(ni))) <= 1
+
+
+def test_second_call_does_not_retrace() -> None:
+    traces = []
+
+    def f(y: jax.Array, args: jax.Array) -> jax.Array:
+        traces.append(1)
+        return jnp.sum((y - args) ** 2)
+
+    minimize(f, jnp.zeros(3), jnp.ones(3))
+    n = len(traces)
+    minimize(f, jnp.ones(3), jnp.array([2.0, 3.0, 4.0]))
+    assert len(traces) == n
