@@ -664,6 +664,9 @@ def minimize(
     method is the benchmark winner (``benchmarks/solvers.py``): lowest loss after 30
     iterations with the fewest evaluations on both the stand-in and the real stage objective.
 
+    Dtypes: with ``jax_enable_x64`` on, pass float64 variables; optimistix 0.1.0 builds its
+    L-BFGS history in the default float type and fails on float32 variables then.
+
     Traced: ``y0``, ``args``. Static (recompile on change): ``fn``, ``method``, ``max_steps``,
     ``max_evals``, ``history``, ``rtol``, ``atol``. Safe under ``jax.jit`` and ``jax.vmap``
     (a row that has stopped is frozen while the others run, so ``vmap`` equals per-row solves).
@@ -682,7 +685,8 @@ def minimize(
             tol=atol,
             history_size=history,
             linesearch="zoom",
-            implicit_diff=False,  # a plain while_loop: fn may close over outer tracers
+            implicit_diff=False,  # no custom_root: fn may close over outer tracers
+            unroll=False,  # keep lax.while_loop (early exit), not a masked scan
         )
         y, st = solver.run(y0, args)
         converged = st.error <= atol

@@ -68,7 +68,7 @@ def batch(model):
 def batched_result(model, batch):
     problem = make_problem(model, BodyPrior(kind="l2"))
     data, _ = prepare_frames(batch, np.tile([1000.0, 800.0], (3, 1)), dtype=np.float64)
-    orient = jnp.asarray(np.tile(initial_orientations(False), (3, 1)), jnp.float32)
+    orient = jnp.asarray(np.tile(initial_orientations(False), (3, 1)), jnp.float64)
     return problem, data, orient, fit_rows(problem, default_schedule(), data, orient, OPTS)
 
 
@@ -196,3 +196,29 @@ def test_sharded_over_two_host_devices_equals_unsharded(model, batch, golden, tm
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert float(proc.stdout.strip().splitlines()[-1]) <= 1e-9
+
+
+def test_pair_mesh_penalty_equals_full_mesh_penalty(model):
+    """The collision stages pose only the colliding triangles' vertices: same E_C."""
+    from jsmplx import collision
+    from jsmplx._fit import self_collision
+    from jsmplx._objective import pair_mesh
+    from jsmplx._subset import pose_state, pose_subset
+
+    coll = self_collision(model, max_collisions=64, max_vertices=384)
+    rng = np.random.default_rng(5)
+    params = jsmplx.SMPLXParams(body_pose=jnp.asarray(rng.normal(size=63) * 0.3))
+    verts = jsmplx.forward(model, params).vertices
+    pairs, count, _ = coll.detect(verts)
+    assert int(count) > 0  # the golden mesh is a random triangle soup: it collides
+    pm = pair_mesh(model, pairs, coll.max_vertices)
+    jm = joints_model(model)
+    sub = pose_subset(pose_state(jm, params), pm.vertices)
+    got = collision.penetration_penalty(sub[pm.triangles], pm.pairs)
+    want = collision.penetration_penalty(verts[model.faces], pairs)
+    kept = int(jnp.sum(jnp.all(pm.pairs >= 0, -1)))
+    assert not bool(pm.overflow) and kept == min(int(count), 64)
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+    # a vertex budget too small for the pairs: dropped pairs are reported, never silent
+    small = pair_mesh(model, pairs, 8)
+    assert bool(small.overflow)

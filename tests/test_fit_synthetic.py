@@ -1,0 +1,72 @@
+"""Fitting the procedural body to exact synthetic 2D keypoints: recovered 3D joints.
+
+Tolerances come from measurements on this body (benchmarks/RESULTS.md, "Fit accuracy"):
+with exact 2D keypoints, 30 L-BFGS iterations per stage and the demo VPoser prior, the
+per-frame body PA-MPJPE measured 42–199 mm (median ≈ 55 mm) over 8 frames, the large values
+being monocular depth ambiguities of limbs under a 5000 px focal length. The test asserts a
+median under 90 mm and a clear gain over the mean-pose baseline, and a 2D fit within pixels.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jsmplx
+from jsmplx import evaluate, openpose, synthetic, vposer
+from jsmplx._camera import project
+from jsmplx._fit import FitOptions, fit
+from jsmplx._objective import BodyPrior
+
+N = 4
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    return synthetic.make_frames(N, seed=3, render=False)
+
+
+@pytest.fixture(scope="module")
+def fitted(frames):
+    model = jsmplx.load_model(synthetic.model_path(), num_pca_comps=12, dtype=jnp.float64)
+    targets, sizes, focal = [], [], []
+    for fr in frames:
+        p = fr.keypoints["people"][0]
+        arr = lambda k, p=p: np.asarray(p[k], float).reshape(-1, 3)  # noqa: E731
+        targets.append(
+            openpose.keypoints_to_targets(
+                arr("pose_keypoints_2d"), arr("hand_left_keypoints_2d"),
+                arr("hand_right_keypoints_2d"), arr("face_keypoints_2d"),
+            )  # fmt: skip
+        )
+        sizes.append(fr.ground_truth["image_size"])
+        focal.append(float(fr.ground_truth["focal_length"]))
+    targets = np.stack(targets)
+    prior = BodyPrior(kind="vposer", vposer=vposer.load_demo(dtype=jnp.float64))
+    opts = FitOptions(max_iters=30, camera_iters=30, use_collision=False)
+    out = fit(model, targets, np.stack(sizes), prior=prior, focal_lengths=np.array(focal),
+              options=opts)  # fmt: skip
+    return model, targets, np.array(focal), np.stack(sizes), out
+
+
+def test_recovers_body_joints(frames, fitted):
+    model, _, _, _, out = fitted
+    gt = np.stack([fr.ground_truth["joints"][0][:127] for fr in frames])
+    body = slice(0, 22)
+    err = evaluate.pa_mpjpe(out["joints"][:, body], gt[:, body])
+    rest = np.asarray(jsmplx.forward(model, jsmplx.SMPLXParams()).joints)[body]
+    base = evaluate.pa_mpjpe(np.broadcast_to(rest, gt[:, body].shape), gt[:, body])
+    assert np.median(err) < 0.090, err
+    assert np.median(err) < 0.6 * np.median(base), (err, base)
+
+
+def test_reprojection_and_stage_losses(fitted):
+    model, targets, focal, sizes, out = fitted
+    jmap = openpose.model_joint_map("smplx")
+    for i in range(N):
+        x = np.asarray(project(jnp.asarray(out["joints"][i][jmap]), focal[i],
+                               jnp.asarray(sizes[i] / 2.0), jnp.zeros(3)))  # fmt: skip
+        r = np.linalg.norm(x - targets[i, :, :2], axis=-1)
+        assert np.median(r[:25]) < 12.0, r[:25]
+    assert np.all(out["stage_losses"] <= out["stage_start"] * (1 + 1e-9))
