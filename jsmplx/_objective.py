@@ -329,7 +329,7 @@ def pair_mesh(model: SMPLXModel, pairs: Int[Array, "K 2"], max_vertices: int) ->
     srt = ids[order]
     first = jnp.concatenate([jnp.ones((1,), bool), srt[1:] != srt[:-1]])
     rank = jnp.cumsum(first) - 1
-    inv = jnp.zeros_like(ids).at[order].set(rank).reshape(k, 2, 3)
+    inv = jnp.zeros_like(ids).at[order].set(rank.astype(ids.dtype)).reshape(k, 2, 3)
     uniq = jnp.zeros((max_vertices,), ids.dtype).at[jnp.where(first, rank, max_vertices)].set(
         srt, mode="drop"
     )
