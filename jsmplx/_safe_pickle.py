@@ -1,92 +1,99 @@
-"""A restricted unpickler for the body-model files of the SMPL family.
+"""Restricted unpicklers for the array pickles of the ecosystem (models, GMM, segmentation).
 
 Old ``.pkl`` model files hold ``chumpy.Ch`` arrays and scipy sparse matrices pickled with
-protocol 2. This reader resolves only the few globals such files name (REFERENCE §1) to plain
-array shims, never imports chumpy, and refuses every other global before anything runs.
+protocol 2; SMPLify's ``gmm_08.pkl`` may be an old sklearn object; the reference's part
+segmentation is a dict of arrays. One reader serves them all: it resolves only numpy array
+globals plus, per file kind, a few class names mapped to inert attribute holders (never
+importing chumpy or sklearn), and refuses every other global before anything runs.
 """
 
 from __future__ import annotations
 
 import io
 import pickle
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 import scipy.sparse
 from numpy._core import multiarray as _multiarray
 
-__all__ = ["UnsafePickleError", "load_array_pickle", "to_plain"]
+__all__ = [
+    "UnsafePickleError",
+    "AttributeShim",
+    "ARRAY_GLOBALS",
+    "MODEL_GLOBALS",
+    "restricted_load",
+    "load_array_pickle",
+    "to_plain",
+]
 
 
 class UnsafePickleError(pickle.UnpicklingError):
-    """A pickle names a global that is not an array type of numpy, scipy or chumpy."""
+    """A pickle names a global outside the allowed array types."""
 
 
-class _ChumpyArray:
-    """Stand-in for ``chumpy.ch.Ch``: keeps the pickled state; the array is ``state['x']``."""
+class AttributeShim:
+    """Inert stand-in for a pickled class: keeps the pickled state, runs nothing."""
 
     def __setstate__(self, state: Any) -> None:
+        if isinstance(state, tuple) and len(state) == 2:  # (dict, slot state)
+            state = {**(state[0] or {}), **(state[1] or {})}
         self.state = state
+        if isinstance(state, dict):
+            self.__dict__.update({k: v for k, v in state.items() if isinstance(k, str)})
+
+
+class _ChumpyArray(AttributeShim):
+    """``chumpy.ch.Ch``: the array is ``state['x']``."""
 
     def to_numpy(self) -> np.ndarray:
-        state = self.state
-        if isinstance(state, Mapping) and "x" in state:
-            return np.asarray(state["x"])
+        if isinstance(self.state, Mapping) and "x" in self.state:
+            return np.asarray(self.state["x"])
         raise pickle.UnpicklingError("chumpy array without an 'x' field")
 
 
-class _CscMatrix:
-    """Stand-in for ``scipy.sparse.csc_matrix``: rebuilt from data/indices/indptr/shape."""
+class _SparseMatrix(AttributeShim):
+    """``scipy.sparse`` CSC / CSR matrix, rebuilt from data / indices / indptr / shape."""
 
-    def __setstate__(self, state: Any) -> None:
-        self.state = state
+    kind: Any = scipy.sparse.csc_matrix
 
-    def to_scipy(self) -> scipy.sparse.csc_matrix:
-        return self._rebuild(scipy.sparse.csc_matrix)
-
-    def _rebuild(self, cls: Any) -> Any:
+    def to_scipy(self) -> Any:
         s = self.state
         if not isinstance(s, Mapping) or not {"data", "indices", "indptr"} <= set(s):
             raise pickle.UnpicklingError("sparse matrix without data/indices/indptr")
-        shape = s.get("_shape", s.get("shape"))
+        shape = tuple(int(n) for n in s.get("_shape", s.get("shape")))
         arrays = (np.asarray(s["data"]), np.asarray(s["indices"]), np.asarray(s["indptr"]))
-        return cls(arrays, shape=tuple(int(n) for n in shape))
+        return self.kind(arrays, shape=shape)
 
 
-class _CsrMatrix(_CscMatrix):
-    """Stand-in for ``scipy.sparse.csr_matrix``."""
-
-    def to_scipy(self) -> scipy.sparse.csr_matrix:  # type: ignore[override]
-        return self._rebuild(scipy.sparse.csr_matrix)
+class _CsrMatrix(_SparseMatrix):
+    kind = scipy.sparse.csr_matrix
 
 
 def _reconstructor(cls: type, base: type, state: Any) -> Any:
-    """Safe ``copy_reg._reconstructor``: only for our shims on ``object``."""
-    if cls not in (_ChumpyArray, _CscMatrix, _CsrMatrix) or base is not object:
-        raise UnsafePickleError(f"refuses copy_reg._reconstructor for {cls!r}")
-    return object.__new__(cls)
+    """Safe ``copy_reg._reconstructor``: only for shims on ``object`` and numpy arrays."""
+    if isinstance(cls, type) and issubclass(cls, AttributeShim) and base is object:
+        return object.__new__(cls)
+    if cls in (np.ndarray, np.dtype, set) and base in (object, np.ndarray, set):
+        return base.__new__(cls) if base is object else base.__new__(cls, state)
+    raise UnsafePickleError(f"refuses copy_reg._reconstructor for {cls!r}")
 
 
 def _codecs_encode(text: str, encoding: str = "utf-8") -> bytes:
-    if encoding not in ("latin1", "latin-1", "utf-8", "utf8"):
+    if encoding.lower().replace("-", "") not in ("latin1", "utf8", "iso88591"):
         raise UnsafePickleError(f"refuses _codecs.encode with encoding {encoding!r}")
     return text.encode(encoding)
 
 
-_ALLOWED: dict[tuple[str, str], Any] = {
-    ("chumpy.ch", "Ch"): _ChumpyArray,
-    ("chumpy", "Ch"): _ChumpyArray,
+#: Globals that plain numpy arrays (and sets, bytes in protocol 2) need.
+ARRAY_GLOBALS: dict[tuple[str, str], Any] = {
     ("numpy", "ndarray"): np.ndarray,
     ("numpy", "dtype"): np.dtype,
     ("numpy.core.multiarray", "_reconstruct"): _multiarray._reconstruct,
     ("numpy._core.multiarray", "_reconstruct"): _multiarray._reconstruct,
     ("numpy.core.multiarray", "scalar"): _multiarray.scalar,
     ("numpy._core.multiarray", "scalar"): _multiarray.scalar,
-    ("scipy.sparse.csc", "csc_matrix"): _CscMatrix,
-    ("scipy.sparse._csc", "csc_matrix"): _CscMatrix,
-    ("scipy.sparse.csr", "csr_matrix"): _CsrMatrix,
-    ("scipy.sparse._csr", "csr_matrix"): _CsrMatrix,
     ("__builtin__", "set"): set,
     ("builtins", "set"): set,
     ("__builtin__", "object"): object,
@@ -96,30 +103,63 @@ _ALLOWED: dict[tuple[str, str], Any] = {
     ("copyreg", "_reconstructor"): _reconstructor,
 }
 
+#: Model files add chumpy arrays and scipy sparse matrices (REFERENCE §1).
+MODEL_GLOBALS: dict[tuple[str, str], Any] = {
+    **ARRAY_GLOBALS,
+    ("chumpy.ch", "Ch"): _ChumpyArray,
+    ("chumpy", "Ch"): _ChumpyArray,
+    ("scipy.sparse.csc", "csc_matrix"): _SparseMatrix,
+    ("scipy.sparse._csc", "csc_matrix"): _SparseMatrix,
+    ("scipy.sparse.csr", "csr_matrix"): _CsrMatrix,
+    ("scipy.sparse._csr", "csr_matrix"): _CsrMatrix,
+}
 
-class _ArrayUnpickler(pickle.Unpickler):
-    def __init__(self, file: io.BufferedIOBase, source: str) -> None:
+
+class _Restricted(pickle.Unpickler):
+    def __init__(
+        self,
+        file: io.BufferedIOBase,
+        source: str,
+        allowed: Mapping[tuple[str, str], Any],
+        resolve: Callable[[str, str], Any] | None,
+        error: type[pickle.UnpicklingError],
+    ) -> None:
         super().__init__(file, encoding="latin1")
-        self._source = source
+        self._source, self._allowed, self._resolve, self._error = source, allowed, resolve, error
 
     def find_class(self, module: str, name: str) -> Any:
-        key = (module, name)
-        if key not in _ALLOWED:
-            raise UnsafePickleError(
-                f"{self._source}: refuses to load global '{module}.{name}' "
-                "(only numpy, scipy.sparse and chumpy array types are allowed)"
-            )
-        return _ALLOWED[key]
+        if (module, name) in self._allowed:
+            return self._allowed[(module, name)]
+        found = self._resolve(module, name) if self._resolve else None
+        if found is not None:
+            return found
+        raise self._error(
+            f"{self._source}: refuses to load global '{module}.{name}' "
+            "(only array types are allowed)"
+        )
 
     def persistent_load(self, pid: Any) -> Any:
-        raise UnsafePickleError(f"{self._source}: persistent ids are not allowed in model files")
+        raise self._error(f"{self._source}: persistent ids are not allowed in this file")
+
+
+def restricted_load(
+    data: bytes,
+    source: str,
+    *,
+    allowed: Mapping[tuple[str, str], Any] = ARRAY_GLOBALS,
+    resolve: Callable[[str, str], Any] | None = None,
+    error: type[pickle.UnpicklingError] = UnsafePickleError,
+) -> Any:
+    """Unpickle ``data`` resolving only ``allowed`` globals (and what ``resolve`` maps to a
+    non-None object); anything else raises ``error`` naming ``source`` and the global."""
+    return _Restricted(io.BytesIO(data), source, allowed, resolve, error).load()
 
 
 def to_plain(obj: Any) -> Any:
     """Replace array shims by numpy arrays / scipy matrices, recursively in dicts and lists."""
     if isinstance(obj, _ChumpyArray):
         return obj.to_numpy()
-    if isinstance(obj, _CscMatrix):
+    if isinstance(obj, _SparseMatrix):
         return obj.to_scipy()
     if isinstance(obj, dict):
         return {k: to_plain(v) for k, v in obj.items()}
@@ -129,9 +169,6 @@ def to_plain(obj: Any) -> Any:
 
 
 def load_array_pickle(data: bytes, source: str) -> Any:
-    """Unpickle ``data`` allowing only array globals; ``source`` names the file in errors.
-
-    Chumpy arrays become ``numpy.ndarray`` and sparse matrices ``scipy.sparse`` matrices.
-    Any other global raises :class:`UnsafePickleError` before it can be called.
-    """
-    return to_plain(_ArrayUnpickler(io.BytesIO(data), source).load())
+    """Unpickle a body-model file: chumpy arrays become ``numpy.ndarray``, sparse matrices
+    ``scipy.sparse`` matrices; any other global raises :class:`UnsafePickleError`."""
+    return to_plain(restricted_load(data, source, allowed=MODEL_GLOBALS))

@@ -9,16 +9,15 @@ return a scalar; batch them with ``jax.vmap``.
 
 from __future__ import annotations
 
-import io
 import os
-import pickle
 from typing import Any
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
-from numpy._core import multiarray as _multiarray
+
+from ._safe_pickle import AttributeShim, UnsafePickleError, restricted_load
 
 __all__ = [
     "ANGLE_PRIOR_SCALE",
@@ -162,62 +161,15 @@ def gmm_prior(
     return jnp.square(weight) * jnp.min(0.5 * quad + gmm.constants)
 
 
-class UnsafeGMMError(pickle.UnpicklingError):
+class UnsafeGMMError(UnsafePickleError):
     """The GMM pickle names a global outside numpy arrays and the sklearn mixture classes."""
 
 
-class _SklearnShim:
-    """Stand-in for an sklearn mixture object: holds the pickled attributes, runs nothing."""
-
-    def __setstate__(self, state: Any) -> None:
-        if isinstance(state, tuple) and len(state) == 2:  # (dict, slotstate)
-            state = {**(state[0] or {}), **(state[1] or {})}
-        if not isinstance(state, dict):
-            raise pickle.UnpicklingError("sklearn object with a non-dict state")
-        self.__dict__.update(state)
-
-
-def _reconstructor(cls: Any, base: Any, state: Any) -> Any:
-    if cls is not _SklearnShim or base is not object:
-        raise UnsafeGMMError(f"refuses copy_reg._reconstructor for {cls!r}")
-    return object.__new__(cls)
-
-
-def _codecs_encode(text: str, encoding: str = "utf-8") -> bytes:
-    if encoding not in ("latin1", "latin-1", "utf-8", "utf8"):
-        raise UnsafeGMMError(f"refuses _codecs.encode with encoding {encoding!r}")
-    return text.encode(encoding)
-
-
-_GMM_ALLOWED: dict[tuple[str, str], Any] = {
-    ("numpy", "ndarray"): np.ndarray,
-    ("numpy", "dtype"): np.dtype,
-    ("numpy.core.multiarray", "_reconstruct"): _multiarray._reconstruct,
-    ("numpy._core.multiarray", "_reconstruct"): _multiarray._reconstruct,
-    ("numpy.core.multiarray", "scalar"): _multiarray.scalar,
-    ("numpy._core.multiarray", "scalar"): _multiarray.scalar,
-    ("__builtin__", "object"): object,
-    ("builtins", "object"): object,
-    ("_codecs", "encode"): _codecs_encode,
-    ("copy_reg", "_reconstructor"): _reconstructor,
-    ("copyreg", "_reconstructor"): _reconstructor,
-}
-
-
-class _GMMUnpickler(pickle.Unpickler):
-    def __init__(self, file: io.BufferedIOBase, source: str) -> None:
-        super().__init__(file, encoding="latin1")
-        self._source = source
-
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) in _GMM_ALLOWED:
-            return _GMM_ALLOWED[(module, name)]
-        if module.startswith("sklearn.mixture") and name in ("GMM", "GaussianMixture"):
-            return _SklearnShim  # never imports sklearn
-        raise UnsafeGMMError(f"{self._source}: refuses to load global '{module}.{name}'")
-
-    def persistent_load(self, pid: Any) -> Any:
-        raise UnsafeGMMError(f"{self._source}: persistent ids are not allowed in a GMM file")
+def _sklearn_mixture(module: str, name: str) -> Any:
+    """Old sklearn mixture objects become inert attribute holders (sklearn is never imported)."""
+    if module.startswith("sklearn.mixture") and name in ("GMM", "GaussianMixture"):
+        return AttributeShim
+    return None
 
 
 def load_gmm(path: str | os.PathLike[str], dim: int | None = 63) -> GMMPrior:
@@ -226,7 +178,9 @@ def load_gmm(path: str | os.PathLike[str], dim: int | None = 63) -> GMMPrior:
     restricted unpickler, marginalised to ``dim`` coordinates (:func:`make_gmm`)."""
     path = os.fspath(path)
     with open(path, "rb") as f:
-        obj = _GMMUnpickler(f, os.path.basename(path)).load()
+        obj = restricted_load(
+            f.read(), os.path.basename(path), resolve=_sklearn_mixture, error=UnsafeGMMError
+        )
     attrs = obj if isinstance(obj, dict) else getattr(obj, "__dict__", {})
 
     def pick(*names: str) -> np.ndarray:

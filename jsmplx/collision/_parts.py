@@ -7,17 +7,13 @@ the skinning weights of the model or from the reference's ``{segm, parents}`` pi
 
 from __future__ import annotations
 
-import codecs
-import copyreg
-import io
 import pathlib
-import pickle
-from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
-from numpy._core import multiarray as _multiarray
+
+from .._safe_pickle import restricted_load
 
 __all__ = [
     "SMPLX_PARENTS",
@@ -101,51 +97,6 @@ def face_parts_from_weights(
 # --- reading the reference's segmentation pickle -------------------------------------------------
 
 
-def _codecs_encode(text: str, encoding: str = "latin1") -> bytes:
-    if codecs.lookup(encoding).name not in ("iso8859-1", "utf-8"):
-        raise pickle.UnpicklingError(f"_codecs.encode with encoding {encoding!r} is refused")
-    return text.encode(encoding)
-
-
-_ARRAY_TYPES = (np.ndarray, np.dtype, set)
-
-
-def _reconstructor(cls: Any, base: Any, state: Any) -> Any:
-    if cls not in _ARRAY_TYPES:
-        raise pickle.UnpicklingError(f"copy_reg._reconstructor of {cls!r} is refused")
-    return copyreg._reconstructor(cls, base, state)  # type: ignore[attr-defined]
-
-
-_ALLOWED_GLOBALS: dict[tuple[str, str], Any] = {
-    ("numpy.core.multiarray", "_reconstruct"): _multiarray._reconstruct,
-    ("numpy._core.multiarray", "_reconstruct"): _multiarray._reconstruct,
-    ("numpy", "ndarray"): np.ndarray,
-    ("numpy", "dtype"): np.dtype,
-    ("_codecs", "encode"): _codecs_encode,
-    ("copy_reg", "_reconstructor"): _reconstructor,
-    ("copyreg", "_reconstructor"): _reconstructor,
-    ("__builtin__", "set"): set,
-    ("builtins", "set"): set,
-}
-
-
-class _SegmentationUnpickler(pickle.Unpickler):
-    def __init__(self, file: io.BufferedIOBase, source: str) -> None:
-        super().__init__(file, encoding="latin1")
-        self._source = source
-
-    def find_class(self, module: str, name: str) -> Any:
-        try:
-            return _ALLOWED_GLOBALS[(module, name)]
-        except KeyError:
-            raise pickle.UnpicklingError(
-                f"{self._source}: refusing to load global {module}.{name}"
-            ) from None
-
-    def persistent_load(self, pid: Any) -> Any:
-        raise pickle.UnpicklingError(f"{self._source}: refusing persistent id {pid!r}")
-
-
 def load_part_segmentation(path: str | pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a part segmentation pickle ``{'segm': (F,) ints, 'parents': ...}`` safely.
 
@@ -157,8 +108,7 @@ def load_part_segmentation(path: str | pathlib.Path) -> tuple[np.ndarray, np.nda
     arrays, ``part_parents[p] = -1`` for a root or a part without faces.
     """
     path = pathlib.Path(path)
-    with path.open("rb") as fh:
-        data = _SegmentationUnpickler(fh, str(path)).load()  # type: ignore[arg-type]
+    data = restricted_load(path.read_bytes(), str(path))
     if not isinstance(data, dict) or "segm" not in data or "parents" not in data:
         raise ValueError(f"{path}: expected a dict with 'segm' and 'parents'")
     segm = np.asarray(data["segm"]).astype(np.int64).reshape(-1)
