@@ -947,20 +947,10 @@ def run_render(
 
 def procrustes_align(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """``pred`` ``(N, 3)`` after the similarity transform (scale, rotation, translation) that
-    best maps it onto ``gt`` in least squares (Umeyama 1991, with the reflection guard)."""
-    p = np.asarray(pred, np.float64)
-    g = np.asarray(gt, np.float64)
-    mp, mg = p.mean(0), g.mean(0)
-    pc, gc = p - mp, g - mg
-    var = (pc**2).sum()
-    if var <= 0:
-        return np.broadcast_to(mg, p.shape).copy()
-    u, s, vt = np.linalg.svd(gc.T @ pc)
-    d = np.ones(3)
-    d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
-    rot = (u * d) @ vt
-    scale = (s * d).sum() / var
-    return scale * pc @ rot.T + mg
+    best maps it onto ``gt`` in least squares (Umeyama 1991; :func:`jsmplx.evaluate.procrustes`)."""
+    from .evaluate import procrustes_align as _align
+
+    return _align(pred, gt)
 
 
 def run_evaluate(
@@ -970,18 +960,24 @@ def run_evaluate(
     quiet: bool = False,
     body_joints: int = 22,
 ) -> dict[str, Any]:
-    """PA-MPJPE and v2v (mm) of saved results against ground truth.
+    """PA-MPJPE and v2v (mm) of saved results against ground truth (:mod:`jsmplx.evaluate`).
 
     Ground truth: ``<ground_truth>/<image>/<person:03d>.npz`` with ``joints_3d`` (and
-    ``vertices``), any frame. Each error is computed after its own similarity Procrustes
-    alignment: ``pa_mpjpe_body_mm`` on the first ``body_joints`` joints (pelvis … wrists),
-    ``pa_mpjpe_mm`` on all joints the two share, ``v2v_mm`` on the vertices. Returns
-    per-person rows and means; writes ``evaluation.json`` in ``output_folder``.
+    ``vertices``), any frame. Each error of ``mean`` is computed after its own similarity
+    Procrustes alignment: ``pa_mpjpe_body_mm`` on the first ``body_joints`` joints (pelvis …
+    wrists), ``pa_mpjpe_mm`` on all joints the two share, ``v2v_mm`` on the vertices. When both
+    joint sets have a known layout (127 / 144 / 73 / 45 joints), ``parts_mm`` adds the Table A.1
+    breakdown (alignment on body or on body + hands + face joints; errors per part, v2v under
+    the same alignment). Returns per-person rows and means; writes ``evaluation.json`` in
+    ``output_folder``.
     """
+    from . import evaluate as ev
+
     log = _Log(quiet)
     out = pathlib.Path(output_folder)
     rows: list[dict[str, Any]] = []
     missing: list[str] = []
+    parts: list[dict[str, dict[str, float]]] = []
     for g in sorted(pathlib.Path(ground_truth).glob("*/*.npz")):
         res = out / "results" / g.parent.name / g.name
         if not res.is_file():
@@ -992,21 +988,36 @@ def run_evaluate(
             jg, jr = zg["joints_3d"].reshape(-1, 3), zr["joints_3d"].reshape(-1, 3)
             n = min(len(jg), len(jr))
             nb = min(body_joints, n)
-            for name, m in (("pa_mpjpe_body_mm", nb), ("pa_mpjpe_mm", n)):
-                al = procrustes_align(jr[:m], jg[:m])
-                row[name] = float(np.linalg.norm(al - jg[:m], axis=1).mean() * 1000.0)
+            row["pa_mpjpe_body_mm"] = float(ev.pa_mpjpe(jr[:nb], jg[:nb]) * 1000.0)
+            row["pa_mpjpe_mm"] = float(ev.pa_mpjpe(jr[:n], jg[:n]) * 1000.0)
+            vg = vr = None
             if "vertices" in zg.files and "vertices" in zr.files:
                 vg, vr = zg["vertices"].reshape(-1, 3), zr["vertices"].reshape(-1, 3)
                 if vg.shape == vr.shape:
-                    al = procrustes_align(vr, vg)
-                    row["v2v_mm"] = float(np.linalg.norm(al - vg, axis=1).mean() * 1000.0)
+                    row["v2v_mm"] = float(ev.v2v(vr, vg) * 1000.0)
+                else:
+                    vg = vr = None
+            if len(jg) == len(jr) and ev.infer_layout(len(jg)) is not None:
+                tab = ev.mean_table(ev.evaluate_parts(jr, jg, vr, vg))
+                tab.pop("self", None)
+                row["parts_mm"] = tab
+                parts.append(tab)
             rows.append(row)
     means = {
         k: float(np.mean([r[k] for r in rows if k in r]))
         for k in ("pa_mpjpe_body_mm", "pa_mpjpe_mm", "v2v_mm")
         if any(k in r for r in rows)
     }
-    report = {"persons": len(rows), "missing": missing, "mean": means, "per_person": rows}
+    report: dict[str, Any] = {"persons": len(rows), "missing": missing, "mean": means}
+    if parts:
+        report["parts_mm"] = {
+            a: {
+                k: float(np.nanmean([p[a][k] for p in parts if k in p.get(a, {})]))
+                for k in parts[0][a]
+            }
+            for a in parts[0]
+        }
+    report["per_person"] = rows
     write_json(out / "evaluation.json", report)
     for m in missing:
         log(f"{m}: no result to evaluate")

@@ -1,0 +1,90 @@
+"""Run every benchmark program of this folder: ``python -m benchmarks [--quick] [--only a,b]``.
+
+Each module runs as its own ``python -m benchmarks.<name>`` process, so its JAX settings
+(float64, forced host devices) cannot leak into the next one; each appends its own section to
+``benchmarks/RESULTS.md``. ``--quick`` is passed to the modules that accept it (small sizes; the
+whole suite is meant to finish in minutes). Modules that are scripts rather than benchmarks
+(``train_demo_vposer``) are skipped. The exit status is non-zero when any module failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import subprocess
+import sys
+import time
+
+HERE = pathlib.Path(__file__).resolve().parent
+#: Not benchmarks: helper modules and one-off scripts.
+SKIP = {"__init__", "__main__", "_common", "train_demo_vposer"}
+#: Preferred order (cheap first); modules not named here run after, alphabetically.
+ORDER = ("forward", "vposer", "collision", "solvers", "synthetic", "fit", "evaluation", "sweep")
+
+
+def discover() -> list[str]:
+    """Benchmark module names present in this folder, in :data:`ORDER`."""
+    names = sorted(
+        p.stem for p in HERE.glob("*.py") if p.stem not in SKIP and not p.stem.startswith("_")
+    )
+    rank = {n: i for i, n in enumerate(ORDER)}
+    return sorted(names, key=lambda n: (rank.get(n, len(ORDER)), n))
+
+
+def command(name: str, quick: bool, record: bool) -> list[str]:
+    """The command line of one module: ``--quick`` and its no-record flag when it has them."""
+    src = (HERE / f"{name}.py").read_text()
+    cmd = [sys.executable, "-m", f"benchmarks.{name}"]
+    if quick and '"--quick"' in src:
+        cmd.append("--quick")
+    if not record:
+        for flag in ("--no-write", "--no-record"):
+            if f'"{flag}"' in src:
+                cmd.append(flag)
+                break
+    return cmd
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    ap.add_argument("--quick", action="store_true", help="small sizes in every module")
+    ap.add_argument("--only", default="", help="comma-separated module names")
+    ap.add_argument("--skip", default="", help="comma-separated module names to leave out")
+    ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
+    ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per module")
+    args = ap.parse_args(argv)
+    names = discover()
+    if args.only:
+        wanted = [n.strip() for n in args.only.split(",") if n.strip()]
+        unknown = sorted(set(wanted) - set(names))
+        if unknown:
+            ap.error(f"unknown benchmark(s) {unknown}; present: {names}")
+        names = [n for n in names if n in wanted]
+    skip = {n.strip() for n in args.skip.split(",") if n.strip()}
+    names = [n for n in names if n not in skip]
+    failed, times = [], {}
+    for name in names:
+        cmd = command(name, args.quick, not args.no_record)
+        print(f"== {' '.join(cmd[1:])}", flush=True)
+        t0 = time.perf_counter()
+        try:
+            rc = subprocess.run(cmd, cwd=HERE.parent, timeout=args.timeout).returncode
+        except subprocess.TimeoutExpired:
+            rc = -1
+            print(f"!! {name}: timed out after {args.timeout:.0f} s", flush=True)
+        times[name] = time.perf_counter() - t0
+        if rc != 0:
+            failed.append(name)
+            print(f"!! {name}: exit status {rc}", flush=True)
+    print(
+        "\n".join(
+            f"{n:12s} {t:7.1f} s{'  FAILED' if n in failed else ''}" for n, t in times.items()
+        )
+    )
+    print(f"total {sum(times.values()):.1f} s")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
