@@ -101,7 +101,8 @@ class FitConfig:
     # Solver.
     optim_type: str = "lbfgsls"
     lr: float = 1.0
-    maxiters: int = 30
+    maxiters: int = 100
+    collision_maxiters: int = 30
     ftol: float = 1e-9
     gtol: float = 1e-9
     # Batching.

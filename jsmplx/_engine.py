@@ -73,7 +73,8 @@ class SMPLifyXEngine:
         self.schedule = schedule_from_config(cfg)
         self.fit_options = FitOptions(
             max_iters=cfg.maxiters,
-            camera_iters=cfg.maxiters,
+            collision_iters=min(cfg.maxiters, cfg.collision_maxiters),
+            camera_iters=min(cfg.maxiters, 30),
             use_collision=bool(cfg.interpenetration),
             flip_threshold=cfg.side_view_thsh,
             rtol=cfg.ftol,

@@ -59,8 +59,10 @@ __all__ = [
 class FitOptions:
     """Static settings of a fit (a change recompiles).
 
-    ``max_iters`` L-BFGS iterations per stage (30 in SMPLify-X), ``camera_iters`` for the camera
-    stage, ``method`` one of :data:`jsmplx._solver.METHODS`, ``history`` the L-BFGS memory,
+    ``max_iters`` L-BFGS iterations per stage without collision and ``collision_iters`` (None:
+    ``max_iters``) per stage with it — SMPLify-X runs blocks of 30 iterations, up to 30 blocks
+    while the loss changes; the defaults follow the measured accuracy/time trade-off of
+    ``benchmarks/RESULTS.md`` — ``camera_iters`` for the camera stage, ``method`` one of :data:`jsmplx._solver.METHODS`, ``history`` the L-BFGS memory,
     ``rtol`` the relative-loss-change stop, ``flip_threshold`` the 2D shoulder distance (px)
     under which the flipped orientation is also tried, ``use_collision`` enables the
     self-collision term from stage ``collision_start`` on (set by :meth:`for_schedule`;
@@ -70,7 +72,8 @@ class FitOptions:
     runs ``ceil(max_iters / collision_every)`` blocks.
     """
 
-    max_iters: int = 30
+    max_iters: int = 100
+    collision_iters: int | None = 30
     camera_iters: int = 30
     method: str = DEFAULT_METHOD
     history: int = 10
@@ -303,8 +306,9 @@ def _fit_one(
 
         def colliding(v, w):
             fn = lambda y, pm: objective(y, data, w, problem, True, pm)  # noqa: E731
-            every = max(1, min(opts.collision_every, opts.max_iters))
-            blocks = -(-opts.max_iters // every)
+            iters = opts.max_iters if opts.collision_iters is None else opts.collision_iters
+            every = max(1, min(opts.collision_every, iters))
+            blocks = -(-iters // every)
             coll = problem.collision
 
             def detect(v):
