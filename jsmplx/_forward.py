@@ -167,7 +167,10 @@ def skin(
 ) -> Float[Array, "V 3"]:
     """Step 5: linear blend skinning ``v' = Σ_j w_vj (R_j v + t_j)``."""
     t = (weights @ transforms.reshape(transforms.shape[0], 12)).reshape(-1, 3, 4)
-    return jnp.einsum("vab,vb->va", t[:, :, :3], points) + t[:, :, 3]
+    # one (3×4)·(4) product on homogeneous points: measured fastest on XLA:CPU for forward and
+    # forward+grad at B = 1 and 64 (the 3×3 product plus a separate translation is ~1.6× slower)
+    homogeneous = jnp.concatenate([points, jnp.ones_like(points[:, :1])], axis=-1)
+    return jnp.einsum("vab,vb->va", t, homogeneous)
 
 
 def landmarks(
