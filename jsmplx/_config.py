@@ -101,7 +101,7 @@ class FitConfig:
     # Solver.
     optim_type: str = "lbfgsls"
     lr: float = 1.0
-    maxiters: int = 100
+    maxiters: int = 150
     collision_maxiters: int = 30
     ftol: float = 1e-9
     gtol: float = 1e-9

@@ -59,20 +59,23 @@ __all__ = [
 class FitOptions:
     """Static settings of a fit (a change recompiles).
 
-    ``max_iters`` L-BFGS iterations per stage without collision and ``collision_iters`` (None:
-    ``max_iters``) per stage with it — SMPLify-X runs blocks of 30 iterations, up to 30 blocks
-    while the loss changes; the defaults follow the measured accuracy/time trade-off of
-    ``benchmarks/RESULTS.md`` — ``camera_iters`` for the camera stage, ``method`` one of :data:`jsmplx._solver.METHODS`, ``history`` the L-BFGS memory,
-    ``rtol`` the relative-loss-change stop, ``flip_threshold`` the 2D shoulder distance (px)
-    under which the flipped orientation is also tried, ``use_collision`` enables the
-    self-collision term from stage ``collision_start`` on (set by :meth:`for_schedule`;
-    ``None`` means no stage evaluates the full mesh). ``collision_every`` is the detection
-    cadence: colliding pairs are detected every ``collision_every`` L-BFGS iterations and
-    reused in between (the L-BFGS memory restarts with each detection), so a collision stage
-    runs ``ceil(max_iters / collision_every)`` blocks.
+    - ``max_iters``: L-BFGS iterations per stage without collision; ``collision_iters`` per
+      stage with it (None: ``max_iters``); ``camera_iters`` for the camera stage. SMPLify-X
+      runs blocks of 30 iterations, up to 30 blocks while the loss changes; the defaults
+      follow the accuracy/time trade-off measured in ``benchmarks/RESULTS.md``.
+    - ``method``: one of :data:`jsmplx._solver.METHODS`; ``history``: the L-BFGS memory;
+      ``rtol``: the relative-loss-change stop.
+    - ``flip_threshold``: 2D shoulder distance (px) under which the flipped orientation is
+      also tried (``inf``: always).
+    - ``use_collision``: the self-collision term from stage ``collision_start`` on (set by
+      :meth:`for_schedule`; ``None``: no collision stage).
+    - ``collision_every``: detection cadence. Colliding pairs are detected every
+      ``collision_every`` iterations and reused in between (the L-BFGS memory restarts at
+      each detection), so a collision stage runs ``ceil(collision_iters / collision_every)``
+      blocks.
     """
 
-    max_iters: int = 100
+    max_iters: int = 150
     collision_iters: int | None = 30
     camera_iters: int = 30
     method: str = DEFAULT_METHOD
