@@ -1,10 +1,12 @@
 """Fitting the procedural body to exact synthetic 2D keypoints: recovered 3D joints.
 
-Tolerances come from measurements on this body (benchmarks/RESULTS.md, "Fit accuracy"):
-with exact 2D keypoints, 30 L-BFGS iterations per stage and the demo VPoser prior, the
-per-frame body PA-MPJPE measured 42–199 mm (median ≈ 55 mm) over 8 frames, the large values
-being monocular depth ambiguities of limbs under a 5000 px focal length. The test asserts a
-median under 90 mm and a clear gain over the mean-pose baseline, and a 2D fit within pixels.
+Tolerances come from measurements on this body (benchmarks/RESULTS.md, "Fit accuracy against
+the iteration budget", `python -m benchmarks.budget`): with exact 2D keypoints, 30 L-BFGS
+iterations per stage and the demo VPoser prior, the body PA-MPJPE of 8 frames was 42–209 mm
+(median 65 mm) against 117–190 mm (median 166 mm) for the mean pose; the large values are
+monocular depth ambiguities of limbs under a 5000 px focal length. The test (4 other frames,
+30 iterations to stay fast) asserts a median under 90 mm, a clear gain over the mean pose, and a
+2D fit within pixels (median 4.8 px measured).
 """
 
 from __future__ import annotations
