@@ -28,14 +28,7 @@ from ._common import append_results
 def _targets(frames: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     t, sizes, focal, gt = [], [], [], []
     for fr in frames:
-        p = fr.keypoints["people"][0]
-        arr = lambda k, p=p: np.asarray(p[k], float).reshape(-1, 3)  # noqa: E731
-        t.append(
-            openpose.keypoints_to_targets(
-                arr("pose_keypoints_2d"), arr("hand_left_keypoints_2d"),
-                arr("hand_right_keypoints_2d"), arr("face_keypoints_2d"),
-            )  # fmt: skip
-        )
+        t.append(openpose.person_targets(fr.keypoints["people"][0]))
         sizes.append(fr.ground_truth["image_size"])
         focal.append(float(fr.ground_truth["focal_length"]))
         gt.append(fr.ground_truth["joints"][0][:127])
@@ -62,7 +55,7 @@ def main(argv: list[str] | None = None) -> None:
     jmap = openpose.model_joint_map("smplx")
     rows = [
         "| iterations per stage | body PA-MPJPE per frame (mm) | median | mean | median 2D body "
-        "error (px) | s / frame (B = %d) |" % args.frames,
+        f"error (px) | s / frame (B = {args.frames}) |",
         "|---:|---|---:|---:|---:|---:|",
         f"| 0 (mean pose) | {' '.join(f'{e:.0f}' for e in base)} | {np.median(base):.1f} | "
         f"{base.mean():.1f} | – | – |",

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from . import openpose
+from .openpose import keypoints_to_targets
 
 __all__ = ["NoiseOptions", "EvalSet", "make_eval_set", "corrupt_targets", "openpose_to_targets"]
 
@@ -134,10 +135,9 @@ def openpose_to_targets(keypoints: np.ndarray, use_face_contour: bool = False) -
     """``(…, 137, 3)`` OpenPose points (BODY_25, left hand, right hand, face 70) → the
     ``(…, 118|135, 3)`` SMPLify-X targets of :func:`jsmplx.openpose.keypoints_to_targets`."""
     k = np.asarray(keypoints, np.float64)
-    parts = [k[..., :25, :], k[..., 25:46, :], k[..., 46:67, :], k[..., 67 + 17 : 67 + 68, :]]
-    if use_face_contour:
-        parts.append(k[..., 67 : 67 + 17, :])
-    return np.concatenate(parts, -2)
+    return keypoints_to_targets(
+        k[..., :25, :], k[..., 25:46, :], k[..., 46:67, :], k[..., 67:137, :], use_face_contour
+    )
 
 
 def corrupt_targets(

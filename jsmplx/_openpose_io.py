@@ -348,7 +348,7 @@ def smplifyx_targets(person: PersonKeypoints, use_face_contour: bool = False) ->
     ``use_face_contour`` face[0:17] (118–134: the jaw line). The two pupils face[68:70] are not
     used. Columns are ``(x, y, confidence)`` in pixels.
     """
-    parts = [person.body, person.lhand, person.rhand, person.face[17:68]]
-    if use_face_contour:
-        parts.append(person.face[0:17])
-    return np.concatenate(parts, axis=0).astype(np.float32)
+    from .openpose import keypoints_to_targets
+
+    t = keypoints_to_targets(person.body, person.lhand, person.rhand, person.face, use_face_contour)
+    return t.astype(np.float32)

@@ -16,6 +16,7 @@ __all__ = [
     "target_slices",
     "zero_weight_targets",
     "keypoints_to_targets",
+    "person_targets",
 ]
 
 #: BODY_25 keypoint names in OpenPose order.
@@ -101,9 +102,34 @@ def keypoints_to_targets(
     face: np.ndarray,
     use_face_contour: bool = False,
 ) -> np.ndarray:
-    """Stack one person's OpenPose arrays ``(25,3), (21,3), (21,3), (70,3)`` of ``x, y, c``
-    into the ``(118|135, 3)`` target array: body, hands, face[17:68] (+ face[0:17])."""
-    parts = [body, left_hand, right_hand, face[17:68]]
+    """Stack OpenPose arrays ``(…, 25, 3), (…, 21, 3), (…, 21, 3), (…, 70, 3)`` of ``x, y, c``
+    (or their flat JSON lists) into the ``(…, 118|135, 3)`` targets: body, hands,
+    face[17:68] (+ face[0:17], the contour, last)."""
+    arrays = []
+    for a in (body, left_hand, right_hand, face):
+        a = np.asarray(a, dtype=np.float64)
+        arrays.append(a.reshape(-1, 3) if a.ndim == 1 else a)
+    b, lh, rh, f = arrays
+    parts = [b, lh, rh, f[..., 17:68, :]]
     if use_face_contour:
-        parts.append(face[0:17])
-    return np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in parts], 0)
+        parts.append(f[..., 0:17, :])
+    return np.concatenate(parts, axis=-2)
+
+
+_JSON_KEYS = (
+    ("pose_keypoints_2d", 25),
+    ("hand_left_keypoints_2d", 21),
+    ("hand_right_keypoints_2d", 21),
+    ("face_keypoints_2d", 70),
+)
+
+
+def person_targets(person: dict, use_face_contour: bool = False) -> np.ndarray:
+    """Targets of one ``people[i]`` entry of an OpenPose JSON file (missing parts → zeros).
+
+    No validation: the command line reads files through :mod:`jsmplx._openpose_io`, which
+    reports malformed entries.
+    """
+    parts = [np.asarray(person.get(k) or np.zeros(3 * n), np.float64).reshape(n, 3)
+             for k, n in _JSON_KEYS]  # fmt: skip
+    return keypoints_to_targets(*parts, use_face_contour=use_face_contour)

@@ -34,14 +34,7 @@ def fitted(frames):
     model = jsmplx.load_model(synthetic.model_path(), num_pca_comps=12, dtype=jnp.float64)
     targets, sizes, focal = [], [], []
     for fr in frames:
-        p = fr.keypoints["people"][0]
-        arr = lambda k, p=p: np.asarray(p[k], float).reshape(-1, 3)  # noqa: E731
-        targets.append(
-            openpose.keypoints_to_targets(
-                arr("pose_keypoints_2d"), arr("hand_left_keypoints_2d"),
-                arr("hand_right_keypoints_2d"), arr("face_keypoints_2d"),
-            )  # fmt: skip
-        )
+        targets.append(openpose.person_targets(fr.keypoints["people"][0]))
         sizes.append(fr.ground_truth["image_size"])
         focal.append(float(fr.ground_truth["focal_length"]))
     targets = np.stack(targets)
