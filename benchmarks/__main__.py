@@ -3,16 +3,26 @@
 Each module runs as its own ``python -m benchmarks.<name>`` process, so its JAX settings
 (float64, forced host devices) cannot leak into the next one; each appends its own section to
 ``benchmarks/RESULTS.md``. ``--quick`` is passed to the modules that accept it (small sizes; the
-whole suite is meant to finish in minutes). Modules that are scripts rather than benchmarks
-(``train_demo_vposer``) are skipped. The exit status is non-zero when any module failed.
+whole suite is meant to finish in under 5 minutes). Modules that are scripts rather than
+benchmarks (``train_demo_vposer``) are skipped. The exit status is non-zero when any module
+failed.
+
+The modules share one persistent XLA compilation cache, a fresh folder per run (unless
+``JAX_COMPILATION_CACHE_DIR`` is set): a program compiled by one module is loaded, not
+compiled again, by a later one (the quick fit programs of ``benchmarks.fit`` are those of
+``benchmarks.evaluation --quick``). Compile times recorded by the first module that builds a
+program are therefore real. The per-module wall times are appended to RESULTS.md as well.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -53,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip", default="", help="comma-separated module names to leave out")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per module")
+    ap.add_argument(
+        "--no-shared-cache", action="store_true", help="each module compiles its own programs"
+    )
     args = ap.parse_args(argv)
     names = discover()
     if args.only:
@@ -63,26 +76,48 @@ def main(argv: list[str] | None = None) -> int:
         names = [n for n in names if n in wanted]
     skip = {n.strip() for n in args.skip.split(",") if n.strip()}
     names = [n for n in names if n not in skip]
+    env = dict(os.environ)
+    cache = None
+    if not args.no_shared_cache and not env.get("JAX_COMPILATION_CACHE_DIR"):
+        cache = tempfile.mkdtemp(prefix="jsmplx-bench-xla-")
+        env["JAX_COMPILATION_CACHE_DIR"] = cache
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
     failed, times = [], {}
-    for name in names:
-        cmd = command(name, args.quick, not args.no_record)
-        print(f"== {' '.join(cmd[1:])}", flush=True)
-        t0 = time.perf_counter()
-        try:
-            rc = subprocess.run(cmd, cwd=HERE.parent, timeout=args.timeout).returncode
-        except subprocess.TimeoutExpired:
-            rc = -1
-            print(f"!! {name}: timed out after {args.timeout:.0f} s", flush=True)
-        times[name] = time.perf_counter() - t0
-        if rc != 0:
-            failed.append(name)
-            print(f"!! {name}: exit status {rc}", flush=True)
-    print(
-        "\n".join(
-            f"{n:12s} {t:7.1f} s{'  FAILED' if n in failed else ''}" for n, t in times.items()
+    t_all = time.perf_counter()
+    try:
+        for name in names:
+            cmd = command(name, args.quick, not args.no_record)
+            print(f"== {' '.join(cmd[1:])}", flush=True)
+            t0 = time.perf_counter()
+            try:
+                rc = subprocess.run(cmd, cwd=HERE.parent, timeout=args.timeout, env=env).returncode
+            except subprocess.TimeoutExpired:
+                rc = -1
+                print(f"!! {name}: timed out after {args.timeout:.0f} s", flush=True)
+            times[name] = time.perf_counter() - t0
+            if rc != 0:
+                failed.append(name)
+                print(f"!! {name}: exit status {rc}", flush=True)
+    finally:
+        if cache:
+            shutil.rmtree(cache, ignore_errors=True)
+    total = time.perf_counter() - t_all
+    table = ["| module | wall time (s) | status |", "|---|---:|---|"] + [
+        f"| {n} | {t:.1f} | {'FAILED' if n in failed else 'ok'} |" for n, t in times.items()
+    ]
+    table.append(f"| **total** | **{total:.1f}** | |")
+    print("\n".join(table))
+    if not args.no_record and names:
+        from ._common import append_results
+
+        flags = " --quick" if args.quick else ""
+        sizes = "small sizes (--quick), " if args.quick else ""
+        shared = "one shared compilation cache (fresh folder)" if cache else "no shared cache"
+        body = (
+            f"Every module as its own process, in this order, {sizes}{shared}; wall time per "
+            "module including start-up and compilation.\n\n" + "\n".join(table)
         )
-    )
-    print(f"total {sum(times.values()):.1f} s")
+        append_results("Benchmark suite", body, "python -m benchmarks" + flags)
     return 1 if failed else 0
 
 

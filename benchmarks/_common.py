@@ -62,6 +62,33 @@ def timeit(fn: Callable[[], Any], *, repeat: int = 5, min_time: float = 0.5) -> 
 def append_results(section: str, body: str, command: str) -> None:
     """Append a dated section to ``benchmarks/RESULTS.md`` (never rewrites earlier ones)."""
     if not RESULTS.exists():
-        RESULTS.write_text("# jsmplx benchmark results\n\nEach section is appended by the script named in it.\n")
+        RESULTS.write_text(
+            "# jsmplx benchmark results\n\nEach section is appended by the script named in it.\n"
+        )
+    head = f"\n## {section}\n\nCommand: `{command}`  \nEnvironment: {env_line()}\n\n"
     with RESULTS.open("a") as f:
-        f.write(f"\n## {section}\n\nCommand: `{command}`  \nEnvironment: {env_line()}\n\n{body.rstrip()}\n")
+        f.write(head + body.rstrip() + "\n")
+
+
+def fit_options(iters: int | None = None, **kw: Any) -> Any:
+    """:class:`jsmplx._fit.FitOptions` of a benchmark's iteration budget.
+
+    ``iters=None`` keeps the library's default budget; an int ``N`` gives ``N`` L-BFGS
+    iterations to the plain stages and ``min(N, default)`` to the camera and collision stages
+    (so ``N = 150`` is the default budget and a small ``N`` shrinks every stage). ``kw`` are
+    further FitOptions fields.
+    """
+    from jsmplx._fit import FitOptions
+
+    d = FitOptions()
+    if iters is not None:
+        kw = {"max_iters": iters, "camera_iters": min(iters, d.camera_iters),
+              "collision_iters": min(iters, d.collision_iters or iters), **kw}  # fmt: skip
+    return FitOptions(**kw)
+
+
+def budget_text(opts: Any) -> str:
+    """The iteration budget of FitOptions ``opts`` in words, for the tables' captions."""
+    coll = opts.max_iters if opts.collision_iters is None else opts.collision_iters
+    return (f"{opts.max_iters} L-BFGS iterations per stage, {coll} in the collision stages, "
+            f"{opts.camera_iters} in the camera stage")  # fmt: skip

@@ -19,10 +19,10 @@ import numpy as np
 import jsmplx
 from jsmplx import evaluate, openpose, synthetic, vposer
 from jsmplx._camera import project
-from jsmplx._fit import FitOptions, fit
+from jsmplx._fit import fit
 from jsmplx._objective import BodyPrior
 
-from ._common import append_results
+from ._common import append_results, fit_options
 
 
 def _targets(frames: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -41,12 +41,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--budgets", default="30,100,150")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-record", action="store_true")
-    ap.add_argument("--quick", action="store_true", help="4 frames, budgets 30 and 100")
+    ap.add_argument("--pca", type=int, default=12, help="hand PCA components (CLI default 12)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="4 frames, one budget of 10, 6 hand PCA components (the compiled program of "
+        "`benchmarks.fit --quick` is reused)",
+    )
     args = ap.parse_args(argv)
     if args.quick:
-        args.frames, args.budgets = 4, "30,100"
+        args.frames, args.budgets, args.pca = 4, "10", 6
     frames = synthetic.make_frames(args.frames, seed=args.seed, render=False)
-    model = jsmplx.load_model(synthetic.model_path(), num_pca_comps=12)
+    model = jsmplx.load_model(synthetic.model_path(), num_pca_comps=args.pca)
     targets, sizes, focal, gt = _targets(frames)
     prior = BodyPrior(kind="vposer", vposer=vposer.load_demo())
     body = slice(0, 22)
@@ -61,7 +67,7 @@ def main(argv: list[str] | None = None) -> None:
         f"{base.mean():.1f} | – | – |",
     ]
     for budget in [int(b) for b in args.budgets.split(",")]:
-        opts = FitOptions(max_iters=budget, camera_iters=30, use_collision=False)
+        opts = fit_options(budget, use_collision=False)
         kw = dict(prior=prior, focal_lengths=focal, options=opts, batch_size=args.frames)
         fit(model, targets, sizes, **kw)  # compile
         t0 = time.perf_counter()
@@ -80,14 +86,15 @@ def main(argv: list[str] | None = None) -> None:
         print(rows[-1], flush=True)
     body_text = (
         f"{args.frames} synthetic frames (seed {args.seed}) of the procedural body, exact 2D, true "
-        "focal length, demo VPoser, float32, no collision term, camera stage 30 iterations. "
+        f"focal length, demo VPoser, float32, {args.pca} hand PCA components, no collision "
+        "term, camera stage min(30, budget) iterations. "
         "Baseline in the same run: the mean pose. Large per-frame errors are limbs flipped in "
         "depth (a 5000 px focal length is nearly orthographic) and unusual generated poses.\n\n"
         + "\n".join(rows)
     )
     if not args.no_record:
-        append_results("Fit accuracy against the iteration budget", body_text,
-                       "python -m benchmarks.budget")  # fmt: skip
+        cmd = "python -m benchmarks.budget" + (" --quick" if args.quick else "")
+        append_results("Fit accuracy against the iteration budget", body_text, cmd)
 
 
 if __name__ == "__main__":

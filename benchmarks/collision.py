@@ -60,7 +60,10 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    ap.add_argument("--quick", action="store_true", help="5 repetitions, B = 4, one baseline call")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.reps, args.batch = 5, 4
 
     v, f, parts = demo_body(
         arm_flex=np.deg2rad(90),
@@ -131,7 +134,7 @@ def main(argv=None) -> int:
     same = {tuple(p) for p in np.asarray(pairs)[: int(count)]} == {
         tuple(p) for p in np.asarray(bpairs)[: int(bcount1)]
     }
-    t_brute = _times(lambda: brute(tri), 2)
+    t_brute = _times(lambda: brute(tri), 1 if args.quick else 2)
     ratio = t_brute[0] / t_det[0]
 
     peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -166,7 +169,8 @@ def main(argv=None) -> int:
     print(env_line())
     print(body)
     if not args.no_write:
-        append_results("Collision", body, "python -m benchmarks.collision")
+        cmd = "python -m benchmarks.collision" + (" --quick" if args.quick else "")
+        append_results("Collision", body, cmd)
     return 0
 
 

@@ -15,7 +15,7 @@ joints, and v2v under the same alignment (mm). Tables:
 5. collision term off vs on: mean number of intersecting triangle pairs of the final meshes
    (the ground-truth meshes counted by the same detector) and the errors.
 
-    python -m benchmarks.evaluation [--quick] [--frames 100] [--iters 30] [--no-write]
+    python -m benchmarks.evaluation [--quick] [--frames 100] [--iters N] [--no-write]
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 
 from jsmplx import evaluate as ev
 
-from ._common import append_results
+from ._common import append_results, budget_text, fit_options
 from .fit import demo_prior, eval_set, procedural_model
 
 
@@ -64,14 +64,16 @@ def fit_gmm(poses: np.ndarray, k: int = 8, iters: int = 40, seed: int = 0, reg: 
     return make_gmm(mu, cov, w, dim=None)
 
 
-def run_config(model: Any, es: Any, noisy: bool, prior: Any, iters: int, *, collision: bool = False,
-               body_only: bool = False) -> dict[str, Any]:  # fmt: skip
+def run_config(model: Any, es: Any, noisy: bool, prior: Any, iters: int | None, *,
+               collision: bool = False, body_only: bool = False,
+               collision_iters: int | None = None) -> dict[str, Any]:  # fmt: skip
     """Fit the frames of ``es`` with one configuration; the Table A.1 means (mm), colliding
     pairs, wall time."""
-    from jsmplx._fit import FitOptions, fit, self_collision
+    from jsmplx._fit import fit, self_collision
     from jsmplx._objective import make_problem
 
-    opts = FitOptions(max_iters=iters, camera_iters=iters, use_collision=collision)
+    kw = {} if collision_iters is None else {"collision_iters": collision_iters}
+    opts = fit_options(iters, use_collision=collision, **kw)
     coll = self_collision(model) if collision else None
     problem = make_problem(
         model, prior, collision=coll, use_hands=not body_only, use_face=not body_only
@@ -85,17 +87,33 @@ def run_config(model: Any, es: Any, noisy: bool, prior: Any, iters: int, *, coll
                             kind=model.kind, use_face_contour=model.use_face_contour,
                             gt_kind="smplx", gt_use_face_contour=True)  # fmt: skip
     tab = ev.mean_table(res)
-    pairs = count_collisions(model, out["vertices"])
-    return {"table": tab, "collisions": pairs, "seconds": secs,
+    pairs = collision_counts(model, out["vertices"])
+    return {"table": tab, "median": ev.mean_table(res, statistic="median"),
+            "collisions": float(pairs.mean()),
+            "colliding_frac": float((pairs > 0).mean()), "seconds": secs,
             "loss": float(np.median(out["loss"]))}  # fmt: skip
+
+
+def mean_pose_result(model: Any, es: Any) -> dict[str, dict[str, np.ndarray]]:
+    """:func:`jsmplx.evaluate.evaluate_parts` of the unfitted body (zero pose, shape and
+    expression) against every frame of ``es``: the baseline a fit must beat."""
+    import jsmplx
+
+    out = jsmplx.forward(model, jsmplx.SMPLXParams())
+    n = len(es)
+    j = np.broadcast_to(np.asarray(out.joints), (n, *out.joints.shape))
+    v = np.broadcast_to(np.asarray(out.vertices), (n, *out.vertices.shape))
+    return ev.evaluate_parts(j, es.joints, v, es.vertices, kind=model.kind,
+                             use_face_contour=model.use_face_contour, gt_kind="smplx",
+                             gt_use_face_contour=True)  # fmt: skip
 
 
 _DETECT: dict[Any, Any] = {}
 
 
-def count_collisions(model: Any, vertices: np.ndarray) -> float:
-    """Mean number of intersecting triangle pairs (part-filtered BVH detection of the fit's
-    collision set-up) of meshes ``(N, V, 3)`` of ``model``'s topology."""
+def collision_counts(model: Any, vertices: np.ndarray) -> np.ndarray:
+    """Number of intersecting triangle pairs (part-filtered BVH detection of the fit's
+    collision set-up) of each mesh ``(N, V, 3)`` of ``model``'s topology."""
     from jsmplx._fit import self_collision
 
     key = (model.num_vertices, int(model.faces.shape[0]))
@@ -103,7 +121,7 @@ def count_collisions(model: Any, vertices: np.ndarray) -> float:
         sc = self_collision(model)
         _DETECT[key] = jax.jit(jax.vmap(lambda v: sc.detect(v)[1]))
     counts = _DETECT[key](jnp.asarray(vertices, model.v_template.dtype))
-    return float(np.mean(np.asarray(counts)))
+    return np.asarray(counts)
 
 
 METRICS = ("mpjpe_body", "mpjpe_hands", "mpjpe_face", "v2v")
@@ -111,15 +129,29 @@ METRICS = ("mpjpe_body", "mpjpe_hands", "mpjpe_face", "v2v")
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="8 frames, 10 iterations per stage")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="4 frames, 10 iterations per stage, exact/noisy and collision tables "
+        "only (the prior, model and part ablations need the full run)",
+    )
     ap.add_argument("--frames", type=int, default=100)
-    ap.add_argument("--iters", type=int, default=30)
+    ap.add_argument(
+        "--iters",
+        type=int,
+        default=None,
+        help="L-BFGS iterations of every stage (default: the library's budget)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip", default="", help="comma list of: prior,model,part,collision")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
-    n, iters = (8, 10) if args.quick else (args.frames, args.iters)
+    n, iters = (4, 10) if args.quick else (args.frames, args.iters)
+    iters_text = ("the default budget (" if iters is None else "") + budget_text(fit_options(iters))
+    iters_text += ")" if iters is None else ""
     skip = set(args.skip.split(","))
+    if args.quick:
+        skip |= {"prior", "model", "part"}
     t_start = time.perf_counter()
     es = eval_set(n, args.seed)
     smplx = procedural_model("smplx")
@@ -137,9 +169,16 @@ def main(argv: list[str] | None = None) -> None:
     for noisy in (False, True):
         base[noisy] = run_config(smplx, es, noisy, vp, iters)
         log(f"SMPL-X VPoser {'noisy' if noisy else 'exact'}", base[noisy])
-    rows = {"exact 2D": base[False]["table"], "noisy 2D": base[True]["table"]}
+    mean_pose = mean_pose_result(smplx, es)
+    rows = {"mean pose (no fit; baseline)": ev.mean_table(mean_pose),
+            "exact 2D": base[False]["table"], "noisy 2D": base[True]["table"]}  # fmt: skip
+    med = {"mean pose (no fit; baseline)": ev.mean_table(mean_pose, statistic="median"),
+           "exact 2D": base[False]["median"], "noisy 2D": base[True]["median"]}  # fmt: skip
     sections.append(
-        "**Exact vs noisy 2D** (SMPL-X, demo VPoser)\n\n" + ev.format_table(rows, METRICS)
+        "**Exact vs noisy 2D** (SMPL-X, demo VPoser; means over the frames)\n\n"
+        + ev.format_table(rows, METRICS)
+        + "\n\nThe same, medians over the frames:\n\n"
+        + ev.format_table(med, METRICS)
     )
 
     if "prior" not in skip:
@@ -175,25 +214,37 @@ def main(argv: list[str] | None = None) -> None:
         sections.append("**Holistic vs part** (noisy 2D)\n\n" + ev.format_table(rows, METRICS))
 
     if "collision" not in skip:
+        runs = [("off", base[True])]
         r = run_config(smplx, es, True, vp, iters, collision=True)
         log("collision on", r)
-        gt_pairs = count_collisions(smplx, es.vertices)
-        lines = ["| collision term | intersecting pairs (mean) | v2v body-aligned (mm) | "
-                 "v2v all-aligned (mm) | PA-MPJPE (mm) |",
-                 "|---|---|---|---|---|"]  # fmt: skip
-        for name, x in (("off", base[True]), ("on", r)):
+        runs.append(("on", r))
+        full = fit_options(iters).max_iters
+        if fit_options(iters).collision_iters != full:
+            # the default budget gives the collision stages fewer iterations than the plain
+            # ones; the same budget as with the term off isolates the term itself
+            r2 = run_config(smplx, es, True, vp, iters, collision=True, collision_iters=full)
+            log("collision on, full budget", r2)
+            runs.append((f"on, {full} iterations in the collision stages too", r2))
+        gt = collision_counts(smplx, es.vertices)
+        lines = ["| collision term | intersecting pairs (mean) | frames with pairs | "
+                 "v2v body-aligned (mm) | v2v all-aligned (mm) | PA-MPJPE (mm) |",
+                 "|---|---|---|---|---|---|"]  # fmt: skip
+        for name, x in runs:
             t = x["table"]
-            cells = (x["collisions"], t["body"]["v2v"], t["body_hands_face"]["v2v"],
-                     t["self"]["pa_mpjpe"])  # fmt: skip
-            lines.append(f"| {name} | " + " | ".join(f"{c:.1f}" for c in cells) + " |")
-        lines.append(f"| ground truth | {gt_pairs:.1f} | – | – | – |")
+            cells = (f"{x['collisions']:.1f}", f"{100 * x['colliding_frac']:.0f} %",
+                     f"{t['body']['v2v']:.1f}", f"{t['body_hands_face']['v2v']:.1f}",
+                     f"{t['self']['pa_mpjpe']:.1f}")  # fmt: skip
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append(
+            f"| ground truth | {gt.mean():.1f} | {100 * (gt > 0).mean():.0f} % | – | – | – |"
+        )
         sections.append("**Collision term** (noisy 2D)\n\n" + "\n".join(lines))
 
     elapsed = time.perf_counter() - t_start
     body = (
         f"Fixed synthetic evaluation set: {n} frames, seed {args.seed}, focal lengths "
         f"{sorted(set(es.focal_lengths.tolist()))} px, 640×640; noisy 2D = {es.noise}. "
-        f"Procedural body, float32, {iters} L-BFGS iterations per stage. Errors in mm after a "
+        f"Procedural body, float32, {iters_text}. Errors in mm after a "
         "similarity Procrustes alignment estimated on the body joints (body) or on body + hands + "
         "face joints (all), applied to joints and vertices (`jsmplx.evaluate.evaluate_parts`).\n\n"
         + "\n\n".join(sections)

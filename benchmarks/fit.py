@@ -11,7 +11,7 @@ Two-device scaling runs in a subprocess with ``XLA_FLAGS=--xla_force_host_platfo
 (the rows sharded over two host devices vs the same rows on one). A PNG of frames/s against B
 goes to ``benchmarks/plots/fit_fps.png``.
 
-    python -m benchmarks.fit [--quick] [--batches 1,4,16,64,256] [--iters 30] [--no-write]
+    python -m benchmarks.fit [--quick] [--batches 1,4,16,64,256] [--iters N] [--no-write]
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._common import append_results
+from ._common import append_results, budget_text, fit_options
 
 PLOTS = pathlib.Path(__file__).resolve().parent / "plots"
 
@@ -90,16 +90,14 @@ def _rows(es: Any, b: int, dtype: Any) -> tuple[Any, Any, np.ndarray]:
 
 
 def bench_batches(
-    model: Any, es: Any, batches: list[int], collision: bool, iters: int, repeat: int
+    model: Any, es: Any, batches: list[int], collision: bool, iters: int | None, repeat: int
 ) -> dict[int, dict[str, float]]:
     """Compile time, best call time, frames/s and accuracy of ``fit_rows`` per batch size."""
-    from jsmplx._fit import FitOptions, fit_rows, self_collision
+    from jsmplx._fit import fit_rows, self_collision
     from jsmplx._objective import default_schedule, make_problem
 
     sched = default_schedule(jnp.float32)
-    opts = FitOptions(max_iters=iters, camera_iters=iters, use_collision=collision).for_schedule(
-        sched
-    )
+    opts = fit_options(iters, use_collision=collision).for_schedule(sched)
     problem = make_problem(
         model, demo_prior(), collision=self_collision(model) if collision else None
     )
@@ -129,16 +127,17 @@ def bench_batches(
 _SCALING = textwrap.dedent(
     """
     import json, sys, time, numpy as np, jax, jax.numpy as jnp
+    from benchmarks._common import fit_options
     from benchmarks.fit import procedural_model, demo_prior, eval_set, _rows
-    from jsmplx._fit import FitOptions, fit_rows
+    from jsmplx._fit import fit_rows
     from jsmplx._objective import default_schedule, make_problem
     assert jax.device_count() == 2, jax.devices()
-    b, iters = int(sys.argv[1]), int(sys.argv[2])
+    b, iters = int(sys.argv[1]), (None if sys.argv[2] == "default" else int(sys.argv[2]))
     m = procedural_model()
     es = eval_set(min(b, 8))
     problem = make_problem(m, demo_prior())
     sched = default_schedule(jnp.float32)
-    opts = FitOptions(max_iters=iters, camera_iters=iters, use_collision=False)
+    opts = fit_options(iters, use_collision=False)
     data, orient, _ = _rows(es, b, jnp.float32)
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("batch",))
     sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
@@ -155,12 +154,12 @@ _SCALING = textwrap.dedent(
 )
 
 
-def bench_scaling(b: int, iters: int) -> dict[str, float] | None:
+def bench_scaling(b: int, iters: int | None) -> dict[str, float] | None:
     """Call time of ``B`` rows on one vs two forced host devices (subprocess)."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     root = pathlib.Path(__file__).resolve().parents[1]
     try:
-        cmd = [sys.executable, "-c", _SCALING, str(b), str(iters)]
+        cmd = [sys.executable, "-c", _SCALING, str(b), "default" if iters is None else str(iters)]
         proc = subprocess.run(cmd, env=env, cwd=root,
                               capture_output=True, text=True, timeout=3600, check=True)  # fmt: skip
     except (OSError, subprocess.SubprocessError) as e:
@@ -200,11 +199,18 @@ def plot(results: dict[str, dict[int, dict[str, float]]], path: pathlib.Path, ti
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument(
-        "--quick", action="store_true", help="B = 1, 8; collision at B = 8; 10 iterations"
+        "--quick",
+        action="store_true",
+        help="B = 1, 4; collision at B = 4; 10 iterations; no 2-device run",
     )
     ap.add_argument("--batches", default="1,4,16,64,256")
     ap.add_argument("--collision-batches", default=None, help="default: the same as --batches")
-    ap.add_argument("--iters", type=int, default=30, help="L-BFGS iterations per stage")
+    ap.add_argument(
+        "--iters",
+        type=int,
+        default=None,
+        help="L-BFGS iterations per stage (default: the library's budget)",
+    )
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument(
         "--scaling-batch", type=int, default=16, help="rows of the 2-device run (0: skip)"
@@ -212,7 +218,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     if args.quick:
-        batches, cbatches, iters, repeat, sb = [1, 8], [8], 10, 1, 4
+        batches, cbatches, iters, repeat, sb = [1, 4], [4], 10, 1, 0
     else:
         batches = [int(x) for x in args.batches.split(",")]
         cbatches = [int(x) for x in (args.collision_batches or args.batches).split(",")]
@@ -240,7 +246,7 @@ def main(argv: list[str] | None = None) -> None:
     body = (
         f"Procedural body ({model.num_vertices} vertices, {int(model.faces.shape[0])} faces), "
         "float32, "
-        f"demo VPoser, {iters} L-BFGS iterations per stage (camera stage too), exact 2D of the "
+        f"demo VPoser, {budget_text(fit_options(iters))}, exact 2D of the "
         f"synthetic evaluation set ({len(es)} distinct frames, tiled to B). Baseline (same run): "
         "the B = 1 program in a sequential loop, frames/s = 1 / t(B=1). Accuracy: v2v and "
         "PA-MPJPE over body + hands + face joints after similarity Procrustes.\n\n"
@@ -251,12 +257,13 @@ def main(argv: list[str] | None = None) -> None:
         body += (f"\n\n2-device scaling (forced host devices, B = {sb}, no collision): one device "
                  f"{t1:.2f} s, two devices {t2:.2f} s, speed-up {t1 / t2:.2f}× "
                  f"(the host has {os.cpu_count()} cores shared by both devices).")  # fmt: skip
+    elif args.quick:
+        body += "\n\n2-device scaling: not run by --quick (two more compilations)."
     body += (
         f"\n\nWall time of this benchmark: {elapsed:.0f} s. Plot: `benchmarks/plots/fit_fps.png`."
     )
-    plot(
-        res, PLOTS / "fit_fps.png", f"SMPLify-X fit, {jax.devices()[0].platform}, {iters} it/stage"
-    )
+    it = fit_options(iters).max_iters
+    plot(res, PLOTS / "fit_fps.png", f"SMPLify-X fit, {jax.devices()[0].platform}, {it} it/stage")
     print(body)
     if not args.no_write:
         cmd = "python -m benchmarks.fit" + (" --quick" if args.quick else "")

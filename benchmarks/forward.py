@@ -92,7 +92,8 @@ def bench_jax(path: pathlib.Path, batches: list[int]) -> dict[int, tuple[float, 
         tf = timeit(lambda p=p: fwd(model, p))
         tg = timeit(lambda p=p: grad(p))
         res[b] = (b / tf, b / tg)
-        print(f"jax   B={b:4d}: forward {b / tf:8.1f} bodies/s, forward+grad {b / tg:8.1f} bodies/s")
+        print(f"jax   B={b:4d}: forward {b / tf:8.1f} bodies/s, "
+              f"forward+grad {b / tg:8.1f} bodies/s")  # fmt: skip
     return res
 
 
@@ -166,8 +167,9 @@ def main(argv: list[str] | None = None) -> None:
         path = write_official_size_model(folder)
         res = bench_jax(path, batches)
         torch_res = bench_torch(args.torch_python, folder, batches) if args.torch_python else None
+    torch_head = " smplx/torch forward | smplx/torch forward+grad | ratio (fwd+grad) |"
     rows = ["| B | jsmplx forward (bodies/s) | jsmplx forward+grad (bodies/s) |"
-            + (" smplx/torch forward | smplx/torch forward+grad | ratio (fwd+grad) |" if torch_res else ""),
+            + (torch_head if torch_res else ""),
             "|---|---|---|" + ("---|---|---|" if torch_res else "")]  # fmt: skip
     for b in batches:
         f, g = res[b]
@@ -185,7 +187,8 @@ def main(argv: list[str] | None = None) -> None:
         + "\n\n" + "\n".join(rows)
     )  # fmt: skip
     if not args.no_record:
-        append_results("Forward pass", body, "python -m benchmarks.forward" + (" --quick" if args.quick else ""))
+        cmd = "python -m benchmarks.forward" + (" --quick" if args.quick else "")
+        append_results("Forward pass", body, cmd)
 
 
 if __name__ == "__main__":

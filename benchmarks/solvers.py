@@ -121,9 +121,7 @@ def _chain_objective(y: dict, args: dict) -> tuple[jax.Array, dict]:
     lam_body, lam_shape = 57.4, 10.0
     pose = lam_body**2 * jnp.sum(y["body_pose"] ** 2)
     shape = lam_shape**2 * jnp.sum(y["betas"] ** 2)
-    bend = 3.17 * lam_body * sum(
-        jnp.exp(s * y["body_pose"][j - 1, a]) ** 2 for j, a, s in _BEND
-    )
+    bend = 3.17 * lam_body * sum(jnp.exp(s * y["body_pose"][j - 1, a]) ** 2 for j, a, s in _BEND)
     return data + pose + shape + bend, {"data": data, "pose": pose, "shape": shape, "bend": bend}
 
 
@@ -137,8 +135,12 @@ def make_chain_problem(batch: int, seed: int = 0) -> Problem:
         "body_pose": rng.normal(size=(batch, _NJ - 1, 3)) * 0.25,
         "betas": rng.normal(size=(batch, _NB)),
         "transl": np.stack(
-            [rng.normal(size=batch) * 0.2, rng.normal(size=batch) * 0.2,
-             rng.uniform(9.0, 13.0, batch)], -1
+            [
+                rng.normal(size=batch) * 0.2,
+                rng.normal(size=batch) * 0.2,
+                rng.uniform(9.0, 13.0, batch),
+            ],
+            -1,
         ),  # fmt: skip
     }
     gt = jax.tree.map(jnp.asarray, gt)
@@ -156,7 +158,8 @@ def make_chain_problem(batch: int, seed: int = 0) -> Problem:
         "global_orient": jnp.zeros((batch, 3)),
         "body_pose": jnp.zeros((batch, _NJ - 1, 3)),
         "betas": jnp.zeros((batch, _NB)),
-        "transl": gt["transl"] * jnp.asarray([0.0, 0.0, 1.0])
+        "transl": gt["transl"]
+        * jnp.asarray([0.0, 0.0, 1.0])
         * jnp.asarray(rng.uniform(0.8, 1.2, (batch, 1))),
     }
     n_var = 3 + 3 * (_NJ - 1) + _NB + 3
@@ -329,13 +332,12 @@ def summarise(res: dict, budgets: list[int], methods: list[str], stage_k: int,
         for t in tols:
             hit = [k for k in budgets if gap(res["runs"][m, k]) <= t]
             cells.append(
-                f"{res['runs'][m, hit[0]]['wall'] * 1e3:.1f} (K={hit[0]})"
-                if hit
-                else "not reached"
+                f"{res['runs'][m, hit[0]]['wall'] * 1e3:.1f} (K={hit[0]})" if hit else "not reached"
             )
         lines.append(
             f"| {m} | {np.mean(r['values']):.6e} | {gap(r):.2e} | {r['evals']:.1f} | "
-            f"{r['wall'] * 1e3:.1f} | " + " | ".join(cells)
+            f"{r['wall'] * 1e3:.1f} | "
+            + " | ".join(cells)
             + f" | {np.mean(res['runs'][m, budgets[-1]]['values']):.6e} |"
         )
     lines.append(
@@ -353,13 +355,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--budgets", type=str, default="5,10,20,30,60,120")
     p.add_argument("--methods", type=str, default=",".join(METHODS))
     p.add_argument("--repeat", type=int, default=5)
-    p.add_argument("--quick", action="store_true", help="budgets 10,30 and batch 8")
+    p.add_argument("--quick", action="store_true", help="budget 30, B = 8 only, 3 rounds")
     p.add_argument("--no-write", action="store_true")
     a = p.parse_args(argv)
     if a.model is not None:
         _MODEL_PATH[0] = a.model
-    budgets = [10, 30] if a.quick else [int(x) for x in a.budgets.split(",")]
+    budgets = [30] if a.quick else [int(x) for x in a.budgets.split(",")]
     batch = 8 if a.quick else a.batch
+    if a.quick:
+        a.repeat = min(a.repeat, 3)
     methods = a.methods.split(",")
     stage_k = 30 if 30 in budgets else budgets[len(budgets) // 2]
     tols = (1e-2, 1e-4)
@@ -374,7 +378,7 @@ def main(argv: list[str] | None = None) -> None:
         f"(wall clock on the machine below, shared with other jobs: expect ±30 % noise). "
         f"jaxopt {importlib.metadata.version('jaxopt')}.",
     ]
-    for b in (1, batch):
+    for b in (batch,) if a.quick else (1, batch):
         res = run(problem, b, budgets, methods, a.repeat)
         table = summarise(res, budgets, methods, stage_k, tols)
         print(table, flush=True)

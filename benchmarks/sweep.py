@@ -9,7 +9,7 @@ the unperturbed schedule is reported (the paper: under 6 %). The baseline measur
 same run is the unperturbed schedule itself (weight set 0 of the same program). Writes the plot
 ``benchmarks/plots/sweep.png``.
 
-    python -m benchmarks.sweep [--quick] [--frames 16] [--iters 30] [--collision] [--no-write]
+    python -m benchmarks.sweep [--quick] [--frames 16] [--iters N] [--collision] [--no-write]
 """
 
 from __future__ import annotations
@@ -20,20 +20,21 @@ import time
 
 import numpy as np
 
-from ._common import append_results
+from ._common import append_results, budget_text, fit_options
 from .fit import demo_prior, eval_set, procedural_model
 
 PLOTS = pathlib.Path(__file__).resolve().parent / "plots"
 
 
 def main(argv: list[str] | None = None) -> None:
-    from jsmplx._fit import FitOptions
     from jsmplx._sweep import DEFAULT_FACTORS, plot_sensitivity, run_sweep
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="4 frames, factors ±25 %, 10 iterations")
     ap.add_argument("--frames", type=int, default=16)
-    ap.add_argument("--iters", type=int, default=30)
+    ap.add_argument(
+        "--iters", type=int, default=None, help="default: the library's iteration budget"
+    )
     ap.add_argument("--factors", default=",".join(str(f) for f in DEFAULT_FACTORS))
     ap.add_argument("--collision", action="store_true", help="collision term on (and swept)")
     ap.add_argument("--exact", action="store_true", help="exact instead of noisy 2D")
@@ -50,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     es = eval_set(n)
     model = procedural_model()
-    opts = FitOptions(max_iters=iters, camera_iters=iters, use_collision=args.collision)
+    opts = fit_options(iters, use_collision=args.collision)
     res = run_sweep(model, es.targets(not args.exact), es.image_sizes, es.vertices, es.joints,
                     prior=demo_prior(), focal_lengths=es.focal_lengths, options=opts,
                     factors=factors)  # fmt: skip
@@ -70,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     base_v2v = float(np.nanmean(res.v2v[0]) * 1000)
     body = (
         f"{n} frames of the synthetic evaluation set ({'exact' if args.exact else 'noisy'} 2D), "
-        f"procedural body, float32, demo VPoser, {iters} iterations per stage, collision "
+        f"procedural body, float32, demo VPoser, {budget_text(opts)}, collision "
         f"{'on' if args.collision else 'off'}. {w} weight sets (base + each λ × "
         f"{len(factors)} factors) fitted as one `vmap` over the weight axis: "
         f"{res.v2v.shape[0] * res.v2v.shape[1]} fits in {res.seconds:.1f} s (compile included). "

@@ -10,6 +10,7 @@ errors, 130 after Ctrl-C (completed frames are kept; rerun to resume).
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import sys
 import warnings
@@ -213,6 +214,13 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
     )
     g.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     g.add_argument("-q", "--quiet", action="store_true", help="no messages (summary.json only)")
+    g.add_argument(
+        "--no-compile-cache",
+        dest="compile_cache",
+        action="store_false",
+        help="do not keep compiled programs between runs (default: kept in "
+        "$JSMPLX_CACHE/xla or ~/.cache/jsmplx/xla, unless JAX_COMPILATION_CACHE_DIR is set)",
+    )
     g = p.add_argument_group("plug-ins (advanced)")
     g.add_argument(
         "--engine",
@@ -615,6 +623,33 @@ def _cmd_vposer(args: argparse.Namespace, parser: argparse.ArgumentParser) -> in
     return int(vcli.run_train(args) or 0)
 
 
+def compile_cache_dir() -> pathlib.Path:
+    """Where ``jsmplx fit`` and ``jsmplx demo`` keep compiled XLA programs between runs:
+    ``$JSMPLX_CACHE/xla``, else ``~/.cache/jsmplx/xla``."""
+    root = os.environ.get("JSMPLX_CACHE") or os.path.join(
+        os.path.expanduser("~"), ".cache", "jsmplx"
+    )
+    return pathlib.Path(root) / "xla"
+
+
+def _enable_compile_cache(args: argparse.Namespace) -> None:
+    """Turn on JAX's persistent compilation cache for this process, so a second run with the
+    same batch size, options and model sizes skips compilation (tens of seconds on a CPU).
+    Left alone when the user disabled it or set ``JAX_COMPILATION_CACHE_DIR`` themselves."""
+    if not getattr(args, "compile_cache", False) or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    import jax
+
+    path = compile_cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        _err(f"{path}: compile cache disabled ({err.strerror or err})")
+        return
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``jsmplx`` console script and ``python -m jsmplx``; returns the exit
     code (see the module docstring)."""
@@ -624,6 +659,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    if args.command in ("fit", "demo"):
+        _enable_compile_cache(args)
     if args.command == "fit":
         return _cmd_fit(args)
     if args.command == "demo":

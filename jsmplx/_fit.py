@@ -155,7 +155,9 @@ class SelfCollision(eqx.Module):
 
         return run(tris, self.faces, self.face_parts, self.part_parents)
 
-    def penalty(self, vertices: Float[Array, "V 3"], pairs: Array | None = None) -> Float[Array, ""]:
+    def penalty(
+        self, vertices: Float[Array, "V 3"], pairs: Array | None = None
+    ) -> Float[Array, ""]:
         """``E_C`` (eq. (1)–(4)) of the posed mesh on ``pairs`` (detected now when None)."""
         if pairs is None:
             tris = jax.lax.stop_gradient(vertices[self.faces])
@@ -266,7 +268,8 @@ def _fit_one(
     v = _zeros_variables(problem, dt)
     # camera initialisation: model joints in the mean pose, torso edges (REFERENCE §6)
     params, _ = body_params(problem, v)
-    j_mean = forward_joints(problem.joints, params)[problem.joint_map[:25]]
+    rest = forward_joints(problem.joints, params)  # zero orientation and translation
+    j_mean = rest[problem.joint_map[:25]]
     depth = estimate_depth(j_mean, data.keypoints[:25], data.confidence[:25], data.focal_length)
     data = eqx.tree_at(lambda d: d.init_depth, data, depth.astype(dt))
     v = eqx.tree_at(
@@ -281,9 +284,8 @@ def _fit_one(
     def cam_fn(y, args):
         t, go = y
         vv = eqx.tree_at(lambda q: (q.transl, q.global_orient), v, (t, go))
-        return camera_objective(vv, data, w0, problem)
+        return camera_objective(vv, data, w0, problem, rest)
 
-    cam0, _ = cam_fn((v.transl, v.global_orient), None)
     (t, go), cs = minimize(
         cam_fn,
         (v.transl, v.global_orient),
@@ -303,9 +305,8 @@ def _fit_one(
     def run_stages(v, weights, with_collision):
         def plain(v, w):
             fn = lambda y, args: objective(y, data, w, problem)  # noqa: E731
-            start, _ = fn(v, None)
             y, st = solve(fn, v, None, opts.max_iters)
-            return y, (start, st.value, st.num_steps, st.aux, jnp.zeros((), bool))
+            return y, (st.initial_value, st.value, st.num_steps, st.aux, jnp.zeros((), bool))
 
         def colliding(v, w):
             fn = lambda y, pm: objective(y, data, w, problem, True, pm)  # noqa: E731
@@ -323,12 +324,11 @@ def _fit_one(
             def block(v, _):
                 pm, overflow = detect(v)
                 y, st = solve(fn, v, pm, every)
-                return y, (st.value, st.num_steps, st.aux, overflow)
+                return y, (st.initial_value, st.value, st.num_steps, st.aux, overflow)
 
-            start, _ = fn(v, detect(v)[0])
-            y, (vals, steps, aux, ovf) = jax.lax.scan(block, v, None, length=blocks)
+            y, (starts, vals, steps, aux, ovf) = jax.lax.scan(block, v, None, length=blocks)
             last = jax.tree_util.tree_map(lambda x: x[-1], aux)
-            return y, (start, vals[-1], jnp.sum(steps), last, jnp.any(ovf))
+            return y, (starts[0], vals[-1], jnp.sum(steps), last, jnp.any(ovf))
 
         return jax.lax.scan(colliding if with_collision else plain, v, weights)
 
@@ -360,7 +360,7 @@ def _fit_one(
         joints=out.joints,
         vertices=out.vertices,
         stage_losses=jnp.concatenate([cs.value[None], end]),
-        stage_start=jnp.concatenate([cam0[None], start]),
+        stage_start=jnp.concatenate([cs.initial_value[None], start]),
         stage_steps=jnp.concatenate([cs.num_steps[None], steps]),
         terms=terms,
         loss=end[-1],
@@ -471,9 +471,11 @@ def fit(
     clean = np.where(np.isfinite(targets), targets, 0.0)
     flip = _needs_flip(clean, options.flip_threshold)
     rows = list(range(p)) + [i for i in range(p) if flip[i]]
-    orient = np.stack(
-        [initial_orientations(False)] * p + [initial_orientations(True)] * int(flip.sum())
-    ) if p else np.zeros((0, 3))
+    orient = (
+        np.stack([initial_orientations(False)] * p + [initial_orientations(True)] * int(flip.sum()))
+        if p
+        else np.zeros((0, 3))
+    )
     data, valid = prepare_frames(targets[rows], sizes[rows], focal[rows], dtype)
     n = len(rows)
     bs = batch_size or n
@@ -517,4 +519,3 @@ def fit(
         valid=valid[:p],
     )
     return out
-

@@ -25,6 +25,7 @@ from ._camera import CAMERA_INIT_TARGETS, project
 from .collision import penetration_penalty as _penalty
 from ._forward import SMPLXParams, forward
 from ._model import SMPLXModel
+from ._rotations import rodrigues
 from ._subset import (
     JointsModel,
     VertexSubset,
@@ -381,16 +382,31 @@ def objective(
 
 
 def camera_objective(
-    v: FitVariables, data: FrameData, w: StageWeights, problem: FitProblem
+    v: FitVariables,
+    data: FrameData,
+    w: StageWeights,
+    problem: FitProblem,
+    rest_joints: Float[Array, "J 3"] | None = None,
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
     """Camera stage: squared reprojection error of RHip, LHip, RShoulder, LShoulder times
     ``(1000 / H)²`` plus ``depth_weight² (t_z − t_z,init)²`` (SMPLify-X camera initialisation).
-    Undetected targets (confidence 0) are left out."""
-    params, _ = body_params(problem, v)
-    joints = forward_joints(problem.joints, params)
+    Undetected targets (confidence 0) are left out.
+
+    ``rest_joints``: optional model joints of ``v`` with zero global orientation and
+    translation (the camera stage keeps the body fixed, so they can be computed once). The
+    joints are then ``R(θ₀)(J − J₀) + J₀ + t`` with ``J₀`` the root joint: in LBS the root
+    rotation acts rigidly about the root joint, so this equals the full forward pass exactly
+    (for the skeleton joints used here) and costs a 3×3 product instead of a body."""
     idx = np.asarray(CAMERA_INIT_TARGETS)
     jm = problem.joint_map[idx]
-    proj = project(joints[jm], data.focal_length, data.center, jnp.zeros(3, joints.dtype))
+    if rest_joints is None:
+        params, _ = body_params(problem, v)
+        joints = forward_joints(problem.joints, params)[jm]
+    else:
+        root = rest_joints[0]
+        rot = rodrigues(v.global_orient)
+        joints = (rest_joints[jm] - root) @ rot.T + root + v.transl
+    proj = project(joints, data.focal_length, data.center, jnp.zeros(3, joints.dtype))
     seen = (data.confidence[idx] > 0).astype(joints.dtype)
     dw = 1000.0 / data.image_height
     reproj = dw**2 * jnp.sum(seen[:, None] * (data.keypoints[idx] - proj) ** 2)

@@ -378,6 +378,7 @@ class _SWLBFGSState(eqx.Module):
     result: optx.RESULTS
     num_accepted_steps: Int[Array, ""]
     hessian_update_state: Any
+    f_start: Any = None  # f(y0), set by the first step
 
 
 class StrongWolfeLBFGS(optx.AbstractLBFGS):
@@ -447,6 +448,7 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
             result=optx.RESULTS.successful,
             num_accepted_steps=jnp.array(0),
             hessian_update_state=hessian_update_state,
+            f_start=f,
         )
 
     def step(
@@ -467,9 +469,9 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
            ``p = −H ∇f`` (two-loop recursion), termination test.
         4. Next trial point ``y + α p``.
         """
-        (f_eval, aux_eval), grad_eval = jax.value_and_grad(
-            lambda _y: fn(_y, args), has_aux=True
-        )(state.y_eval)
+        (f_eval, aux_eval), grad_eval = jax.value_and_grad(lambda _y: fn(_y, args), has_aux=True)(
+            state.y_eval
+        )
         eval_info = optx.FunctionInfo.EvalGrad(f_eval, grad_eval)
         step_size, accept, search_result, search_state = self.search.step(
             state.first_step, y, state.y_eval, state.f_info, eval_info, state.search_state
@@ -523,6 +525,7 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
             result=result,
             num_accepted_steps=state.num_accepted_steps + jnp.where(accept, 1, 0),
             hessian_update_state=hessian_update_state,
+            f_start=jnp.where(state.first_step, f_eval, state.f_start),
         )
         return y, new_state, aux
 
@@ -604,7 +607,8 @@ class IterationBudget(optx.AbstractMinimiser):
 class SolveStats(eqx.Module):
     """Per-solve statistics returned by :func:`minimize` (batched along with ``y``).
 
-    - ``value``: ``f(y)`` at the returned ``y`` (re-evaluated once, the same for all methods).
+    - ``value``: ``f(y)`` at the returned ``y``.
+    - ``initial_value``: ``f(y0)``.
     - ``aux``: the auxiliary output of ``fn`` at ``y`` (``None`` if ``fn`` has none).
     - ``num_steps``: accepted quasi-Newton steps (L-BFGS iterations).
     - ``num_evals``: function(-and-gradient) evaluations, line-search trials included.
@@ -614,11 +618,34 @@ class SolveStats(eqx.Module):
     """
 
     value: Float[Array, ""]
+    initial_value: Float[Array, ""]
     aux: Any
     num_steps: Int[Array, ""]
     num_evals: Int[Array, ""]
     converged: Bool[Array, ""]
     result: optx.RESULTS
+
+
+def _ravel(tree: PyTree[Array]) -> tuple[Array, Callable[[Array], PyTree[Array]]]:
+    """Concatenate the leaves of ``tree`` into one vector (in the leaves' common float type)
+    and return it with the inverse, which restores each leaf's shape and dtype."""
+    leaves, treedef = jtu.tree_flatten(tree)
+    if len(leaves) == 1 and leaves[0].ndim == 1:
+        return leaves[0], lambda x: jtu.tree_unflatten(treedef, [x])
+    dtype = jnp.result_type(*leaves)
+    shapes = [leaf.shape for leaf in leaves]
+    dtypes = [leaf.dtype for leaf in leaves]
+    sizes = [leaf.size for leaf in leaves]
+    flat = jnp.concatenate([jnp.ravel(leaf).astype(dtype) for leaf in leaves])
+
+    def unravel(x: Array) -> PyTree[Array]:
+        out, start = [], 0
+        for shape, dt, n in zip(shapes, dtypes, sizes, strict=True):
+            out.append(x[start : start + n].reshape(shape).astype(dt))
+            start += n
+        return jtu.tree_unflatten(treedef, out)
+
+    return flat, unravel
 
 
 def _silent(**kwargs: Any) -> None:
@@ -672,10 +699,15 @@ def minimize(
     (a row that has stopped is frozen while the others run, so ``vmap`` equals per-row solves).
     """
     has_aux = _has_aux(fn, y0, args)
-    fn_aux: Callable = fn if has_aux else (lambda y, a: (fn(y, a), None))
+    fn_tree: Callable = fn if has_aux else (lambda y, a: (fn(y, a), None))
     if max_evals is None:
         max_evals = 3 * max_steps + 20
-    y0 = jtu.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x, float)), y0)
+    y0_tree = jtu.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x, float)), y0)
+    # The solvers run on one flat vector: their vector algebra (two-loop recursion, line
+    # search, tests) is then one array op instead of one per leaf, which keeps the compiled
+    # program small; fn sees the original pytree.
+    y0, unravel = _ravel(y0_tree)
+    fn_aux: Callable = lambda x, a: fn_tree(unravel(x), a)  # noqa: E731
 
     if method == "jaxopt_lbfgs_zoom":
         solver = jaxopt.LBFGS(
@@ -718,10 +750,18 @@ def minimize(
         num_evals = sol.stats["num_steps"]
         result = sol.result
 
-    value, aux = fn_aux(y, args)
+    if method == "strong_wolfe_lbfgs":
+        # the state holds f and aux of the last accepted iterate (the returned y) and f(y0):
+        # no extra evaluation, so each stage carries one copy of fn in the compiled program
+        value, aux, initial = sol.state.f_info.f, sol.aux, sol.state.f_start
+    else:
+        value, aux = fn_aux(y, args)
+        initial = fn_aux(y0, args)[0]
     result = optx.RESULTS.where(jnp.isfinite(value), result, optx.RESULTS.nonfinite)
+    y = unravel(y)
     stats = SolveStats(
         value=value,
+        initial_value=initial,
         aux=aux,
         num_steps=jnp.asarray(num_steps),
         num_evals=jnp.asarray(num_evals),

@@ -288,17 +288,23 @@ def evaluate_parts(
 
 
 def mean_table(
-    result: Mapping[str, Mapping[str, np.ndarray]], scale: float = 1000.0
+    result: Mapping[str, Mapping[str, np.ndarray]],
+    scale: float = 1000.0,
+    statistic: str = "mean",
 ) -> dict[str, dict[str, float]]:
-    """Batch means of :func:`evaluate_parts` (non-finite rows left out), times ``scale``
-    (metres → mm by default)."""
+    """Batch means (or medians, ``statistic="median"``) of :func:`evaluate_parts`, non-finite
+    rows left out, times ``scale`` (metres → mm by default). Table A.1 reports means; the
+    median shows the typical frame when a few frames fail (e.g. limbs flipped in depth)."""
+    if statistic not in ("mean", "median"):
+        raise ValueError(f"statistic must be 'mean' or 'median', not {statistic!r}")
+    reduce = np.mean if statistic == "mean" else np.median
     out: dict[str, dict[str, float]] = {}
     for a, row in result.items():
         out[a] = {}
         for k, v in row.items():
             v = np.asarray(v, np.float64).ravel()
             v = v[np.isfinite(v)]
-            out[a][k] = float(v.mean() * scale) if v.size else float("nan")
+            out[a][k] = float(reduce(v) * scale) if v.size else float("nan")
     return out
 
 

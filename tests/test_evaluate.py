@@ -105,6 +105,21 @@ def test_format_table_rows() -> None:
     assert text.splitlines()[2].startswith("| jsmplx | ")
 
 
+def test_mean_table_statistics_against_numpy() -> None:
+    rng = np.random.default_rng(4)
+    j = rng.normal(size=(5, 127, 3))
+    res = ev.evaluate_parts(j + 0.02 * rng.normal(size=j.shape), j)
+    res["body"]["mpjpe_body"] = np.array([1.0, 2.0, np.nan, 10.0, 3.0])
+    mean = ev.mean_table(res, scale=1.0)
+    med = ev.mean_table(res, statistic="median", scale=1.0)
+    assert mean["body"]["mpjpe_body"] == pytest.approx(4.0)  # the NaN row is left out
+    assert med["body"]["mpjpe_body"] == pytest.approx(2.5)
+    hands = np.asarray(res["body"]["mpjpe_hands"])
+    assert med["body"]["mpjpe_hands"] == pytest.approx(float(np.median(hands)))
+    with pytest.raises(ValueError, match="statistic"):
+        ev.mean_table(res, statistic="mode")
+
+
 @pytest.fixture(scope="module")
 def tiny_problem(golden):
     meta = json.loads((golden / "smplx_cases.json").read_text())

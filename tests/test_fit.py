@@ -222,3 +222,40 @@ def test_pair_mesh_penalty_equals_full_mesh_penalty(model):
     # a vertex budget too small for the pairs: dropped pairs are reported, never silent
     small = pair_mesh(model, pairs, 8)
     assert bool(small.overflow)
+
+
+def test_camera_objective_rigid_root_equals_full_forward(model):
+    """The camera stage's shortcut (joints rotated rigidly about the root joint) against the
+    full forward pass, value and gradient, for a random non-mean body."""
+    import equinox as eqx
+
+    from jsmplx._fit import _zeros_variables
+    from jsmplx._objective import body_params, camera_objective, stage
+
+    problem = make_problem(model, BodyPrior(kind="l2"))
+    rng = np.random.default_rng(7)
+    v = _zeros_variables(problem, jnp.float64)
+    v = eqx.tree_at(
+        lambda q: (q.body, q.betas, q.left_hand_pose),
+        v,
+        (jnp.asarray(rng.normal(size=v.body.shape) * 0.3), jnp.asarray(rng.normal(size=10)),
+         jnp.asarray(rng.normal(size=v.left_hand_pose.shape))),
+    )  # fmt: skip
+    rest = forward_joints(problem.joints, body_params(problem, v)[0])
+    t = np.concatenate([rng.uniform(100, 900, (118, 2)), np.ones((118, 1))], 1)[None]
+    data, _ = prepare_frames(t, np.array([[1000.0, 800.0]]), dtype=np.float64)
+    data = jax.tree_util.tree_map(lambda x: x[0], data)
+    w = stage(default_schedule(jnp.float64), 0)
+
+    def loss(y, shortcut):
+        vv = eqx.tree_at(lambda q: (q.transl, q.global_orient), v, y)
+        return camera_objective(vv, data, w, problem, rest if shortcut else None)[0]
+
+    for _ in range(3):
+        y = (jnp.asarray(rng.normal(size=3) * [0.2, 0.2, 1.0] + [0, 0, 10.0]),
+             jnp.asarray(rng.normal(size=3)))  # fmt: skip
+        full, g_full = jax.value_and_grad(loss)(y, False)
+        fast, g_fast = jax.value_and_grad(loss)(y, True)
+        np.testing.assert_allclose(fast, full, rtol=1e-10)
+        for a, b in zip(g_fast, g_full, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-8 * float(np.abs(b).max()))

@@ -178,8 +178,9 @@ def test_rosenbrock_reaches_optimum(n: int, budget: int) -> None:
     assert st.result == optx.RESULTS.successful
     np.testing.assert_allclose(y, np.ones(n), atol=1e-5)
     assert float(st.value) < 1e-10
-    _, base = minimize(rosenbrock, rosen_start(n), method="optx_lbfgs", max_steps=budget,
-                       rtol=1e-14, atol=1e-10)
+    _, base = minimize(
+        rosenbrock, rosen_start(n), method="optx_lbfgs", max_steps=budget, rtol=1e-14, atol=1e-10
+    )
     print(
         f"\nRosenbrock {n}-D, budget {budget}: strong-Wolfe L-BFGS f={float(st.value):.3e} "
         f"({int(st.num_steps)} it, {int(st.num_evals)} evals); optx.LBFGS "
@@ -191,8 +192,15 @@ def test_rosenbrock_reaches_optimum(n: int, budget: int) -> None:
 
 @pytest.mark.parametrize("method", METHODS)
 def test_every_method_solves_rosenbrock_10d(method: str) -> None:
-    y, st = minimize(rosenbrock, rosen_start(10), method=method, max_steps=300,
-                     max_evals=3000, rtol=1e-14, atol=1e-9)
+    y, st = minimize(
+        rosenbrock,
+        rosen_start(10),
+        method=method,
+        max_steps=300,
+        max_evals=3000,
+        rtol=1e-14,
+        atol=1e-9,
+    )
     np.testing.assert_allclose(y, np.ones(10), atol=1e-4)
 
 
@@ -233,6 +241,31 @@ def test_pytree_variables_under_jit_with_aux() -> None:
         np.testing.assert_allclose(y[k], target[k], atol=1e-6)
     assert set(st.aux) == {"pose", "transl"}
     np.testing.assert_allclose(st.aux["pose"] + st.aux["transl"], st.value)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_stats_values_equal_direct_evaluation(method: str) -> None:
+    """``value``/``aux`` are fn at the returned y and ``initial_value`` is fn at y0 (taken
+    from the solver state for strong_wolfe_lbfgs, re-evaluated for the others), per row
+    under vmap too."""
+
+    def loss(y: jax.Array, args: tuple) -> tuple[jax.Array, dict]:
+        f = _scaled_rosen(y, args)
+        return f, {"f": f, "y0": y[0]}
+
+    a = jnp.array([1e-2, 1.0, 1e3])
+    c = jnp.stack([jnp.full(4, v) for v in (0.5, 1.0, 2.0)])
+    y0 = jnp.stack([jnp.zeros(4), jnp.full(4, -1.0), jnp.full(4, 0.3)])
+    solve = jax.jit(jax.vmap(lambda y, a_, c_: minimize(loss, y, (a_, c_), method=method,
+                                                        max_steps=12)))  # fmt: skip
+    yb, sb = solve(y0, a, c)
+    for i in range(3):
+        f_end, aux_end = loss(yb[i], (a[i], c[i]))
+        np.testing.assert_allclose(sb.value[i], f_end, rtol=1e-12)
+        np.testing.assert_allclose(sb.aux["f"][i], f_end, rtol=1e-12)
+        np.testing.assert_allclose(sb.aux["y0"][i], aux_end["y0"], rtol=1e-12)
+        np.testing.assert_allclose(sb.initial_value[i], loss(y0[i], (a[i], c[i]))[0], rtol=1e-12)
+        assert float(sb.value[i]) < float(sb.initial_value[i])
 
 
 # ---------------------------------------------------------------------------------------------
