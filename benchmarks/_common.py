@@ -59,6 +59,16 @@ def timeit(fn: Callable[[], Any], *, repeat: int = 5, min_time: float = 0.5) -> 
     return best
 
 
+def command_line(module: str, argv: list[str] | None = None) -> str:
+    """The command that reproduces this run: ``python -m benchmarks.<module>`` and its
+    arguments (``argv``, default ``sys.argv[1:]``), without the no-record flags."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    keep = [a for a in args if a not in ("--no-write", "--no-record")]
+    return " ".join([f"python -m benchmarks.{module}", *keep])
+
+
 def append_results(section: str, body: str, command: str) -> None:
     """Append a dated section to ``benchmarks/RESULTS.md`` (never rewrites earlier ones)."""
     if not RESULTS.exists():

@@ -22,7 +22,7 @@ from jsmplx._camera import project
 from jsmplx._fit import fit
 from jsmplx._objective import BodyPrior
 
-from ._common import append_results, fit_options
+from ._common import append_results, command_line, fit_options
 
 
 def _targets(frames: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> None:
         + "\n".join(rows)
     )
     if not args.no_record:
-        cmd = "python -m benchmarks.budget" + (" --quick" if args.quick else "")
+        cmd = command_line("budget", argv)
         append_results("Fit accuracy against the iteration budget", body_text, cmd)
 
 

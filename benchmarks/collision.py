@@ -27,7 +27,7 @@ from jsmplx import collision as C
 from jsmplx.collision._bvh import _detect, level_capacities
 from jsmplx.collision._demo_body import demo_body
 
-from ._common import append_results, env_line
+from ._common import append_results, command_line, env_line
 
 N_FACES = 20_908
 MAX_COLLISIONS = 1024
@@ -93,7 +93,7 @@ def main(argv=None) -> int:
     det_j, pen_j, both_j = jax.jit(detect), jax.jit(penalty), jax.jit(both)
     pairs, count, overflow = det_j(tri)
     assert not bool(overflow), "tuned capacities overflowed"
-    counts = np.asarray(
+    counts = None if args.quick else np.asarray(
         jax.jit(lambda t: _detect(t, MAX_COLLISIONS, faces, fparts, parents,
                                   C.SMPLX_IGNORED_PART_PAIRS, 0.0, 32, 1 << 17, 1 << 16)[3])(tri)
     )  # fmt: skip
@@ -123,10 +123,12 @@ def main(argv=None) -> int:
     rows.append((str(args.batch), "detection + penalty + gradient, lax.map", *t_mboth, args.batch))
 
     # Unfiltered detection (no body parts: every non-adjacent pair counts), for reference.
-    unf = jax.jit(lambda t: C.find_collisions(t, 4096, faces=faces, **UNFILTERED))
-    _, ucount, uover = unf(tri)
-    t_unf = _times(lambda: unf(tri), args.reps)
-    rows.append(("1", "detection, no part filter", *t_unf, 1))
+    ucount = None
+    if not args.quick:
+        unf = jax.jit(lambda t: C.find_collisions(t, 4096, faces=faces, **UNFILTERED))
+        _, ucount, uover = unf(tri)
+        t_unf = _times(lambda: unf(tri), args.reps)
+        rows.append(("1", "detection, no part filter", *t_unf, 1))
 
     # Baseline: all pairs, same exact test, in the same run.
     brute = jax.jit(lambda t: C.find_collisions_brute_force(t, MAX_COLLISIONS, **kw))
@@ -142,7 +144,12 @@ def main(argv=None) -> int:
     lines = [
         f"Mesh: procedural ellipsoid body, {N_FACES:,} faces (official SMPL-X count), pose with "
         f"self-contact; float32; SMPL-X part filter. Pairs found: {int(count)} "
-        f"({int(ucount)} without the part filter); all-pairs baseline finds the same set: {same}. "
+        + (
+            f"({int(ucount)} without the part filter)"
+            if ucount is not None
+            else "(--quick: the unfiltered run and the per-level counts are left out)"
+        )
+        + f"; all-pairs baseline finds the same set: {same}. "
         f"Load average during the run: {load[0]:.1f} / {load[1]:.1f} on "
         f"{os.cpu_count()} cores (the machine is shared; min is the cleaner figure).",
         "",
@@ -161,7 +168,8 @@ def main(argv=None) -> int:
         f"search, with detection once per iteration) cost ~{100 * t_pen[0] / t_both[0]:.0f}% of "
         f"one that detects.  ",
         f"Capacities: max_collisions {MAX_COLLISIONS}, {TUNED}; level buffers {list(caps)}.  ",
-        f"Node pairs kept per level (ample capacities): {counts.tolist()}.  ",
+        f"Node pairs kept per level (ample capacities): "
+        f"{counts.tolist() if counts is not None else 'not counted'}.  ",
         f"XLA buffers (arguments + outputs + temporaries): {mem_both:.1f} MiB at B = 1, "
         f"{mem_vboth:.1f} MiB at B = {args.batch}; process peak RSS {peak_rss:.0f} MiB.",
     ]
@@ -169,7 +177,7 @@ def main(argv=None) -> int:
     print(env_line())
     print(body)
     if not args.no_write:
-        cmd = "python -m benchmarks.collision" + (" --quick" if args.quick else "")
+        cmd = command_line("collision", argv)
         append_results("Collision", body, cmd)
     return 0
 

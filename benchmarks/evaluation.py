@@ -30,7 +30,7 @@ import numpy as np
 
 from jsmplx import evaluate as ev
 
-from ._common import append_results, budget_text, fit_options
+from ._common import append_results, budget_text, command_line, fit_options
 from .fit import demo_prior, eval_set, procedural_model
 
 
@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> None:
     body = body.replace("(body)", "(body-aligned)").replace("(body_hands_face)", "(all-aligned)")
     print(body)
     if not args.no_write:
-        cmd = "python -m benchmarks.evaluation" + (" --quick" if args.quick else "")
+        cmd = command_line("evaluation", argv)
         append_results("Evaluation and ablations (Table A.1 style)", body, cmd)
 
 

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._common import append_results, budget_text, fit_options
+from ._common import append_results, budget_text, command_line, fit_options
 
 PLOTS = pathlib.Path(__file__).resolve().parent / "plots"
 
@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> None:
     plot(res, PLOTS / "fit_fps.png", f"SMPLify-X fit, {jax.devices()[0].platform}, {it} it/stage")
     print(body)
     if not args.no_write:
-        cmd = "python -m benchmarks.fit" + (" --quick" if args.quick else "")
+        cmd = command_line("fit", argv)
         append_results("Fit throughput (frames/s vs batch size)", body, cmd)
 
 

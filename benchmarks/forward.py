@@ -24,7 +24,7 @@ import numpy as np
 import jsmplx
 from jsmplx._model import SMPLX_PARENTS
 
-from ._common import append_results, timeit
+from ._common import append_results, command_line, timeit
 
 NV, NF = 10475, 20908
 
@@ -77,7 +77,9 @@ def _params(batch: int, seed: int = 1) -> jsmplx.SMPLXParams:
     )  # fmt: skip
 
 
-def bench_jax(path: pathlib.Path, batches: list[int]) -> dict[int, tuple[float, float]]:
+def bench_jax(
+    path: pathlib.Path, batches: list[int], repeat: int = 5
+) -> dict[int, tuple[float, float]]:
     model = jsmplx.load_model(path)
     fwd = jax.jit(jax.vmap(jsmplx.forward, in_axes=(None, 0)))
 
@@ -89,8 +91,8 @@ def bench_jax(path: pathlib.Path, batches: list[int]) -> dict[int, tuple[float, 
     res = {}
     for b in batches:
         p = _params(b)
-        tf = timeit(lambda p=p: fwd(model, p))
-        tg = timeit(lambda p=p: grad(p))
+        tf = timeit(lambda p=p: fwd(model, p), repeat=repeat)
+        tg = timeit(lambda p=p: grad(p), repeat=repeat)
         res[b] = (b / tf, b / tg)
         print(f"jax   B={b:4d}: forward {b / tf:8.1f} bodies/s, "
               f"forward+grad {b / tg:8.1f} bodies/s")  # fmt: skip
@@ -157,7 +159,7 @@ def bench_torch(python: str, folder: pathlib.Path, batches: list[int]) -> dict |
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="B = 1 and 64 only")
+    ap.add_argument("--quick", action="store_true", help="B = 1 and 64 only, best of 3")
     ap.add_argument("--torch-python", help="a Python with torch and smplx for the baseline")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
     args = ap.parse_args(argv)
@@ -165,7 +167,7 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = pathlib.Path(tmp)
         path = write_official_size_model(folder)
-        res = bench_jax(path, batches)
+        res = bench_jax(path, batches, repeat=3 if args.quick else 5)
         torch_res = bench_torch(args.torch_python, folder, batches) if args.torch_python else None
     torch_head = " smplx/torch forward | smplx/torch forward+grad | ratio (fwd+grad) |"
     rows = ["| B | jsmplx forward (bodies/s) | jsmplx forward+grad (bodies/s) |"
@@ -187,7 +189,7 @@ def main(argv: list[str] | None = None) -> None:
         + "\n\n" + "\n".join(rows)
     )  # fmt: skip
     if not args.no_record:
-        cmd = "python -m benchmarks.forward" + (" --quick" if args.quick else "")
+        cmd = command_line("forward", argv)
         append_results("Forward pass", body, cmd)
 
 

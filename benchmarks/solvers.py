@@ -28,7 +28,6 @@ import argparse
 import dataclasses
 import importlib.metadata
 import pathlib
-import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -39,7 +38,7 @@ import numpy as np
 
 from jsmplx._solver import METHODS, minimize
 
-from ._common import append_results, env_line
+from ._common import append_results, command_line, env_line
 
 jax.config.update("jax_enable_x64", True)
 
@@ -384,8 +383,7 @@ def main(argv: list[str] | None = None) -> None:
         print(table, flush=True)
         body.append(f"\n### B = {b}{' (vmap)' if b > 1 else ''}\n\n{table}")
     if not a.no_write:
-        cmd = "python -m benchmarks.solvers " + " ".join(argv if argv is not None else sys.argv[1:])
-        append_results("Solvers", "\n".join(body), cmd.strip())
+        append_results("Solvers", "\n".join(body), command_line("solvers", argv))
 
 
 if __name__ == "__main__":

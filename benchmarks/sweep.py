@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from ._common import append_results, budget_text, fit_options
+from ._common import append_results, budget_text, command_line, fit_options
 from .fit import demo_prior, eval_set, procedural_model
 
 PLOTS = pathlib.Path(__file__).resolve().parent / "plots"
@@ -77,13 +77,14 @@ def main(argv: list[str] | None = None) -> None:
         f"{res.v2v.shape[0] * res.v2v.shape[1]} fits in {res.seconds:.1f} s (compile included). "
         f"Baseline (weight set 0, same program): mean v2v {base_v2v:.1f} mm. Largest |relative "
         f"change| {100 * res.max_abs_relative:.2f} % (paper: < 6 %).\n\n"
-        "Relative change of the mean v2v error (%):\n\n"
+        "Relative change of the mean v2v error (%; v2v after a similarity alignment of the "
+        "fitted vertices to the true ones):\n\n"
         + res.table()
         + f"\n\nWall time of this benchmark: {elapsed:.0f} s. Plot: `benchmarks/plots/sweep.png`."
     )
     print(body)
     if not args.no_write:
-        cmd = "python -m benchmarks.sweep" + (" --quick" if args.quick else "")
+        cmd = command_line("sweep", argv)
         append_results("Weight sensitivity sweep (Fig. A.7)", body, cmd)
 
 

@@ -13,7 +13,7 @@ import os
 import tempfile
 import time
 
-from ._common import append_results
+from ._common import append_results, command_line
 
 OFFICIAL_V, OFFICIAL_F = 10475, 20908
 
@@ -63,7 +63,7 @@ def main() -> None:
         f"{sizes['smpl']:.2f} MB |",
         f"| make_frames (640×640, 1 person, rendered), per frame | {t_frames:.2f} s (n={n}) |",
     ]
-    append_results("Procedural body", "\n".join(lines), "python -m benchmarks.synthetic")
+    append_results("Procedural body", "\n".join(lines), command_line("synthetic"))
     print("\n".join(lines))
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from jsmplx import vposer
 
-from ._common import append_results, timeit
+from ._common import append_results, command_line, timeit
 
 
 def _np_decoder(params: vposer.VPoserParams):  # noqa: ANN202
@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
     text = "\n".join(body)
     print(text)
     if not args.no_write:
-        append_results("VPoser", text, "python -m benchmarks.vposer")
+        append_results("VPoser", text, command_line("vposer", argv))
 
 
 if __name__ == "__main__":

@@ -39,7 +39,9 @@ def _model_path(options: EngineOptions) -> pathlib.Path:
     return pathlib.Path(synthetic.model_path(layout="smplx", gender=options.gender))
 
 
-def _prior(config: FitConfig, vposer_ckpt: pathlib.Path | None, prior_folder: str | None) -> BodyPrior:
+def _prior(
+    config: FitConfig, vposer_ckpt: pathlib.Path | None, prior_folder: str | None
+) -> BodyPrior:
     if config.use_vposer:
         params = _vposer.load_demo() if vposer_ckpt is None else _vposer.load(vposer_ckpt)
         return BodyPrior(kind="vposer", vposer=params)
@@ -120,9 +122,8 @@ class SMPLifyXEngine:
             t = out["var_transl"][i]
             center = batch.image_size[i].astype(np.float64) / 2.0
             joints_cam = out["joints"][i]
-            j2d = np.asarray(
-                project(joints_cam[np.maximum(self.joint_map, 0)], cfg.focal_length, center, np.zeros(3))
-            )
+            mapped = joints_cam[np.maximum(self.joint_map, 0)]
+            j2d = np.asarray(project(mapped, cfg.focal_length, center, np.zeros(3)))
             finite = bool(np.isfinite(out["loss"][i]))
             results.append(
                 PersonResult(

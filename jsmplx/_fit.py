@@ -98,10 +98,11 @@ class SelfCollision(eqx.Module):
     """The collision term's set-up: faces, face parts, part parents and capacities.
 
     ``max_collisions`` pairs are kept per mesh and ``max_vertices`` distinct corner vertices
-    are posed for their penalty (:func:`jsmplx._objective.pair_mesh`); ``node_capacity``, ``max_pairs`` and
-    ``max_candidates`` size the traversal buffers of :func:`jsmplx.collision.find_collisions`
-    (tuned on the official face count, see ``benchmarks/RESULTS.md``); ``margin`` also reports
-    pairs closer than it. Overflow of any buffer is reported by :meth:`detect`.
+    are posed for their penalty (:func:`jsmplx._objective.pair_mesh`); ``node_capacity``,
+    ``max_pairs`` and ``max_candidates`` size the traversal buffers of
+    :func:`jsmplx.collision.find_collisions` (tuned on the official face count, see
+    ``benchmarks/RESULTS.md``); ``margin`` also reports pairs closer than it. Overflow of any
+    buffer is reported by :meth:`detect`.
     """
 
     faces: Array
@@ -149,7 +150,7 @@ class SelfCollision(eqx.Module):
                 return self._find(t, faces, parts, parents), (False, False, False)
             args = [
                 a if b else jnp.broadcast_to(a, (axis_size, *a.shape))
-                for a, b in zip((t, faces, parts, parents), in_batched)
+                for a, b in zip((t, faces, parts, parents), in_batched, strict=True)
             ]
             return jax.lax.map(lambda a: self._find(*a), tuple(args)), (True, True, True)
 

@@ -64,7 +64,9 @@ JOINT_NAMES: tuple[str, ...] = (
     "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar",
     "right_collar", "head", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
     "left_wrist", "right_wrist", "jaw", "left_eye", "right_eye",
-) + tuple(f"{side}_{f}{k}" for side in ("left", "right") for f in _FINGERS for k in (1, 2, 3))  # fmt: skip
+) + tuple(
+    f"{side}_{f}{k}" for side in ("left", "right") for f in _FINGERS for k in (1, 2, 3)
+)  # fmt: skip
 
 #: Parent of each SMPL-X joint (-1 for the root).
 SMPLX_PARENTS: tuple[int, ...] = (
@@ -193,8 +195,12 @@ def _get(raw: Mapping[str, Any], key: str, path: pathlib.Path) -> np.ndarray:
         raise ModelFileError(f"{path}: key '{key}' is not an array ({e})") from e
 
 
-def _check_shape(arr: np.ndarray, shape: Sequence[int | None], key: str, path: pathlib.Path) -> None:
-    ok = arr.ndim == len(shape) and all(s is None or s == n for s, n in zip(shape, arr.shape))
+def _check_shape(
+    arr: np.ndarray, shape: Sequence[int | None], key: str, path: pathlib.Path
+) -> None:
+    ok = arr.ndim == len(shape) and all(
+        s is None or s == n for s, n in zip(shape, arr.shape, strict=True)
+    )
     if not ok:
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise ModelFileError(f"{path}: key '{key}' has shape {arr.shape}, expected {want}")

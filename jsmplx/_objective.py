@@ -22,7 +22,6 @@ from jaxtyping import Array, Bool, Float, Int
 from . import openpose, priors
 from . import vposer as _vposer
 from ._camera import CAMERA_INIT_TARGETS, project
-from .collision import penetration_penalty as _penalty
 from ._forward import SMPLXParams, forward
 from ._model import SMPLXModel
 from ._rotations import rodrigues
@@ -36,6 +35,7 @@ from ._subset import (
     pose_state,
     pose_subset,
 )
+from .collision import penetration_penalty as _penalty
 
 __all__ = [
     "StageWeights",
@@ -231,7 +231,7 @@ def make_problem(
     )
 
 
-def gmof(residual: Float[Array, "..."], rho: float) -> Float[Array, "..."]:
+def gmof(residual: Float[Array, "*shape"], rho: float) -> Float[Array, "*shape"]:
     """Geman–McClure robustifier ``ρ² r² / (r² + ρ²)`` (SMPLify-X data term, ρ = 100 px)."""
     r2 = residual * residual
     return rho**2 * r2 / (r2 + rho**2)
@@ -276,7 +276,8 @@ def data_term(
     """Reprojection term ``(data_w)² Σ_i (w_i c_i)² Σ_{x,y} GMoF(Π(J_i) − x_i)`` with
     ``data_w = λ_data · 1000 / H`` and per-target weights: 1 for body keypoints (0 for Neck,
     hips), ``hand_joints`` for hands, ``face_joints`` for the face."""
-    proj = project(joints[problem.joint_map], data.focal_length, data.center, jnp.zeros(3, joints.dtype))
+    zero = jnp.zeros(3, joints.dtype)
+    proj = project(joints[problem.joint_map], data.focal_length, data.center, zero)
     jw = problem.base_weights * jnp.where(
         problem.is_hand, w.hand_joints, jnp.where(problem.is_face, w.face_joints, 1.0)
     )
@@ -286,7 +287,9 @@ def data_term(
     return dw**2 * jnp.sum(wc[:, None] ** 2 * robust)
 
 
-def prior_terms(problem: FitProblem, v: FitVariables, pose63: Array, w: StageWeights) -> dict[str, Array]:
+def prior_terms(
+    problem: FitProblem, v: FitVariables, pose63: Array, w: StageWeights
+) -> dict[str, Array]:
     """The prior terms of the stage objective (REFERENCE §6), each already weighted."""
     kind = problem.prior.kind
     if kind == "vposer":
@@ -300,7 +303,8 @@ def prior_terms(problem: FitProblem, v: FitVariables, pose63: Array, w: StageWei
         "angle": priors.angle_prior(pose63, priors.ANGLE_PRIOR_SCALE * w.body),
         "shape": priors.l2_prior(v.betas, w.shape),
         "expression": priors.l2_prior(v.expression, w.expression),
-        "hands": priors.l2_prior(v.left_hand_pose, w.hand) + priors.l2_prior(v.right_hand_pose, w.hand),
+        "hands": priors.l2_prior(v.left_hand_pose, w.hand)
+        + priors.l2_prior(v.right_hand_pose, w.hand),
         "jaw": priors.jaw_prior(v.jaw_pose, w.jaw),
     }
 

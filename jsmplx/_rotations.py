@@ -68,13 +68,15 @@ def sixd_to_matrix(x: Float[Array, "... 6"]) -> Float[Array, "... 3 3"]:
     return jnp.stack([b1, b2, b3], axis=-1)
 
 
-def _safe_norm(v: Float[Array, "... 3"]) -> Float[Array, "..."]:
+def _safe_norm(v: Float[Array, "*batch 3"]) -> Float[Array, "*batch"]:
     sq = jnp.sum(v * v, axis=-1)
     pos = sq > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-def matrix_to_quaternion(rotation: Float[Array, "... 3 3"], eps: float = 1e-6) -> Float[Array, "... 4"]:
+def matrix_to_quaternion(
+    rotation: Float[Array, "... 3 3"], eps: float = 1e-6
+) -> Float[Array, "... 4"]:
     """Rotation matrix -> unit quaternion ``(w, x, y, z)`` by the four-case method.
 
     The case is chosen, as torchgeometry does, from the diagonal of ``Rᵀ``: the largest of

@@ -627,12 +627,18 @@ class SolveStats(eqx.Module):
 
 
 def _ravel(tree: PyTree[Array]) -> tuple[Array, Callable[[Array], PyTree[Array]]]:
-    """Concatenate the leaves of ``tree`` into one vector (in the leaves' common float type)
-    and return it with the inverse, which restores each leaf's shape and dtype."""
+    """Concatenate the leaves of ``tree`` into one vector and return it with the inverse,
+    which restores each leaf's shape and dtype.
+
+    The vector has the leaves' common float type promoted to JAX's default float type, so
+    with ``jax_enable_x64`` float32 variables are solved in float64 (optimistix builds parts
+    of its L-BFGS state in the default type and cannot mix them with float32), while ``fn``
+    still sees float32 leaves."""
     leaves, treedef = jtu.tree_flatten(tree)
-    if len(leaves) == 1 and leaves[0].ndim == 1:
+    default = jax.dtypes.canonicalize_dtype(jnp.float64)
+    dtype = jnp.promote_types(jnp.result_type(*leaves), default)
+    if len(leaves) == 1 and leaves[0].ndim == 1 and leaves[0].dtype == dtype:
         return leaves[0], lambda x: jtu.tree_unflatten(treedef, [x])
-    dtype = jnp.result_type(*leaves)
     shapes = [leaf.shape for leaf in leaves]
     dtypes = [leaf.dtype for leaf in leaves]
     sizes = [leaf.size for leaf in leaves]
@@ -691,8 +697,9 @@ def minimize(
     method is the benchmark winner (``benchmarks/solvers.py``): lowest loss after 30
     iterations with the fewest evaluations on both the stand-in and the real stage objective.
 
-    Dtypes: with ``jax_enable_x64`` on, pass float64 variables; optimistix 0.1.0 builds its
-    L-BFGS history in the default float type and fails on float32 variables then.
+    Dtypes: ``y`` keeps the dtypes of ``y0`` and ``fn`` is called with them; the solver's own
+    vectors use the default float type (float64 under ``jax_enable_x64``, where float32
+    variables are then solved in float64).
 
     Traced: ``y0``, ``args``. Static (recompile on change): ``fn``, ``method``, ``max_steps``,
     ``max_evals``, ``history``, ``rtol``, ``atol``. Safe under ``jax.jit`` and ``jax.vmap``

@@ -54,7 +54,8 @@ def test_demo_and_fit_commands_with_the_real_engine(tmp_path):
                     "expression", "body_pose", "body_pose_aa", "full_pose", "joints_3d",
                     "focal_length", "loss", "gender"):  # fmt: skip
             assert key in res, key
-        assert np.asarray(res["body_pose"]).size == 32 and np.asarray(res["body_pose_aa"]).size == 63
+        assert np.asarray(res["body_pose"]).size == 32
+        assert np.asarray(res["body_pose_aa"]).size == 63
         mesh = trimesh.load(out / "meshes" / stem / "000.obj", process=False)
         assert mesh.vertices.shape[0] > 10000
         img = Image.open(out / "data" / "images" / f"{stem}.png")

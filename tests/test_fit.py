@@ -95,7 +95,8 @@ def test_all_missing_keypoints_flagged_not_nan(model, batch):
     assert list(out["valid"]) == [True, False, True]
     assert np.isfinite(out["loss"]).all()
     assert np.isfinite(out["joints"]).all()
-    good = fit(model, batch[[0]], np.array([1000.0, 800.0]), prior=BodyPrior(kind="l2"), options=OPTS)
+    size = np.array([1000.0, 800.0])
+    good = fit(model, batch[[0]], size, prior=BodyPrior(kind="l2"), options=OPTS)
     np.testing.assert_allclose(out["joints"][0], good["joints"][0], atol=1e-5)
 
 
@@ -129,7 +130,8 @@ def test_subset_path_equals_full_forward(golden):
 
 def test_gmof_and_depth_guess():
     r = jnp.array([0.0, 10.0, 100.0, 1e4])
-    np.testing.assert_allclose(gmof(r, 100.0), [0.0, 1e4 * 100 / 10100, 5e3, 1e4 * 1e8 / (1e8 + 1e4)], rtol=1e-6)
+    want = [0.0, 1e4 * 100 / 10100, 5e3, 1e4 * 1e8 / (1e8 + 1e4)]
+    np.testing.assert_allclose(gmof(r, 100.0), want, rtol=1e-6)
     j3 = np.zeros((25, 3))
     j3[5], j3[12], j3[2], j3[9] = [0.2, 0.5, 0], [0.1, 0, 0], [-0.2, 0.5, 0], [-0.1, 0, 0]
     depth = 8.0
@@ -153,7 +155,7 @@ def test_schedule_from_reference_yaml_keys():
     }
     a = schedule_from_config(cfg)
     b = default_schedule()
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(x, y)
 
 
@@ -179,7 +181,8 @@ _SHARD_SCRIPT = textwrap.dedent(
     a = fit_rows(problem, default_schedule(), ds, os_, opts)
     assert len(a.joints.sharding.device_set) == 2
     one = jax.devices()[0]
-    b = fit_rows(problem, default_schedule(), jax.device_put(data, one), jax.device_put(orient, one), opts)
+    b = fit_rows(problem, default_schedule(), jax.device_put(data, one),
+                 jax.device_put(orient, one), opts)  # fmt: skip
     print(json.dumps(float(np.abs(np.asarray(a.joints) - np.asarray(b.joints)).max())))
     """
 )

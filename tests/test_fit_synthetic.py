@@ -65,3 +65,31 @@ def test_reprojection_and_stage_losses(fitted):
         r = np.linalg.norm(x - targets[i, :, :2], axis=-1)
         assert np.median(r[:25]) < 12.0, r[:25]
     assert np.all(out["stage_losses"] <= out["stage_start"] * (1 + 1e-9))
+
+
+def test_collision_term_reduces_self_intersections():
+    """With the collision term (stages 3–5) the fits of frames whose unconstrained fit
+    self-intersects keep fewer intersecting triangle pairs, counted by the BVH detector
+    (itself checked against the all-pairs oracle in test_collision.py). Measured on these 8
+    frames at 30 iterations (float32 model, x64 solver): 1079 pairs in total without the
+    term, 861 with it (one frame from 218 to 6)."""
+    import jax
+
+    from jsmplx._evalset import make_eval_set
+    from jsmplx._fit import self_collision
+
+    es = make_eval_set(8, seed=0)
+    model = jsmplx.load_model(synthetic.model_path(), dtype=jnp.float32)
+    prior = BodyPrior(kind="vposer", vposer=vposer.load_demo())
+    sc = self_collision(model)
+    count = jax.jit(jax.vmap(lambda v: sc.detect(v)[1]))
+    pairs, terms = {}, {}
+    for on in (False, True):
+        opts = FitOptions(max_iters=30, collision_iters=30, use_collision=on)
+        out = fit(model, es.targets(False), es.image_sizes, prior=prior,
+                  focal_lengths=es.focal_lengths, options=opts, batch_size=8)  # fmt: skip
+        pairs[on] = np.asarray(count(jnp.asarray(out["vertices"])))
+        terms[on] = np.asarray(out["terms"]["collision"])
+    assert pairs[False].sum() > 0, "no self-intersection to remove: the test needs other frames"
+    assert np.all(terms[False] == 0) and terms[True][:, 3:].max() > 0, terms
+    assert pairs[True].sum() < pairs[False].sum(), pairs

@@ -248,7 +248,8 @@ def test_smpl_and_smplh_layouts_against_numpy_oracle(tmp_path, kind):
     if kind == "smplh":
         params["left_hand_pose"] = rng.normal(size=45) * 0.3
         params["right_hand_pose"] = rng.normal(size=45) * 0.3
-    out = jsmplx.forward(model, jsmplx.SMPLXParams(**{k: jnp.asarray(v) for k, v in params.items()}))
+    p = jsmplx.SMPLXParams(**{k: jnp.asarray(v) for k, v in params.items()})
+    out = jsmplx.forward(model, p)
     pose = np.concatenate(
         [params["global_orient"], params["body_pose"]]
         + ([params["left_hand_pose"], params["right_hand_pose"]] if kind == "smplh" else [])
@@ -335,7 +336,8 @@ def test_malicious_pickle_refused(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     path = tmp_path / "evil.pkl"
     path.write_bytes(pickle.dumps({"v_template": _Evil()}, protocol=2))
-    with pytest.raises(jsmplx.UnsafePickleError, match=r"evil.pkl: refuses to load global '(os|posix)\.system'"):
+    msg = r"evil.pkl: refuses to load global '(os|posix)\.system'"
+    with pytest.raises(jsmplx.UnsafePickleError, match=msg):
         jsmplx.load_model(path)
     assert not (tmp_path / "pwned").exists()
 

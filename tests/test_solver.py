@@ -268,6 +268,25 @@ def test_stats_values_equal_direct_evaluation(method: str) -> None:
         assert float(sb.value[i]) < float(sb.initial_value[i])
 
 
+@pytest.mark.parametrize("method", METHODS)
+def test_float32_variables_under_x64(method: str) -> None:
+    """With x64 on (as in this suite) float32 variables are solved (in float64) and come back
+    as float32; fn is called with float32 leaves."""
+    assert jnp.zeros(()).dtype == jnp.float64
+    seen = []
+
+    def loss(y: dict, args: None) -> jax.Array:
+        seen.append(y["a"].dtype)
+        return jnp.sum((y["a"] - 1.5) ** 2) + jnp.sum((y["b"] + 0.5) ** 2)
+
+    y0 = {"a": jnp.zeros(3, jnp.float32), "b": jnp.zeros((2, 2), jnp.float32)}
+    y, st = jax.jit(lambda y0: minimize(loss, y0, method=method, max_steps=40))(y0)
+    assert y["a"].dtype == jnp.float32 and y["b"].dtype == jnp.float32
+    assert set(seen) == {jnp.dtype(jnp.float32)}
+    np.testing.assert_allclose(y["a"], 1.5, atol=1e-4)
+    np.testing.assert_allclose(y["b"], -0.5, atol=1e-4)
+
+
 # ---------------------------------------------------------------------------------------------
 # Budget, freezing and vmap
 # ---------------------------------------------------------------------------------------------
