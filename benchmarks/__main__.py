@@ -2,8 +2,10 @@
 
 Each module runs as its own ``python -m benchmarks.<name>`` process, so its JAX settings
 (float64, forced host devices) cannot leak into the next one; each appends its own section to
-``benchmarks/RESULTS.md``. ``--quick`` is passed to the modules that accept it (small sizes; the
-whole suite is meant to finish in under 5 minutes). Modules that are scripts rather than
+``benchmarks/RESULTS.md``. ``--quick`` runs the speed benchmarks (forward pass, VPoser,
+collision, solvers, fit throughput with 2-device scaling) at small sizes, in under 5 minutes on
+a 2-core CPU; ``--quick --all`` adds the accuracy experiments (procedural body, evaluation,
+sweep, iteration budget) at their quick sizes. Modules that are scripts rather than
 benchmarks (``train_demo_vposer``) are skipped. The exit status is non-zero when any module
 failed.
 
@@ -28,6 +30,9 @@ import time
 HERE = pathlib.Path(__file__).resolve().parent
 #: Not benchmarks: helper modules and one-off scripts.
 SKIP = {"__init__", "__main__", "_common", "train_demo_vposer"}
+#: The accuracy experiments (they also have ``--quick`` sizes): left out of ``--quick``
+#: unless ``--all``, which keeps the quick run to the speed benchmarks of the suite.
+ACCURACY = {"synthetic", "evaluation", "sweep", "budget"}
 #: Preferred order (cheap first); modules not named here run after, alphabetically.
 ORDER = ("forward", "vposer", "collision", "solvers", "synthetic", "fit", "evaluation", "sweep")
 
@@ -58,7 +63,13 @@ def command(name: str, quick: bool, record: bool) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    ap.add_argument("--quick", action="store_true", help="small sizes in every module")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="small sizes; the speed benchmarks only (forward, vposer, collision, solvers, "
+        "fit with 2-device scaling) unless --all",
+    )
+    ap.add_argument("--all", action="store_true", help="with --quick: the accuracy experiments too")
     ap.add_argument("--only", default="", help="comma-separated module names")
     ap.add_argument("--skip", default="", help="comma-separated module names to leave out")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
@@ -75,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"unknown benchmark(s) {unknown}; present: {names}")
         names = [n for n in names if n in wanted]
     skip = {n.strip() for n in args.skip.split(",") if n.strip()}
+    if args.quick and not args.all and not args.only:
+        skip |= ACCURACY
     names = [n for n in names if n not in skip]
     env = dict(os.environ)
     cache = None

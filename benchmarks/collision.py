@@ -112,15 +112,19 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     shifts = jnp.asarray(1e-3 * rng.standard_normal((args.batch, 1, 1, 3)), jnp.float32)
     batch = tri[None] + shifts
-    vboth = jax.jit(jax.vmap(both))
-    _, _, bcount, boverflow = vboth(batch)
-    assert not bool(jnp.any(boverflow))
-    t_vboth = _times(lambda: vboth(batch), max(3, args.reps // 4))
-    mem_vboth = _temp_mib(vboth, batch)
-    rows.append((str(args.batch), "detection + penalty + gradient, vmap", *t_vboth, args.batch))
+    mem_vboth = float("nan")
+    if not args.quick:  # --quick: only the lax.map form, the one the fit uses
+        vboth = jax.jit(jax.vmap(both))
+        _, _, bcount, boverflow = vboth(batch)
+        assert not bool(jnp.any(boverflow))
+        t_vboth = _times(lambda: vboth(batch), max(3, args.reps // 4))
+        mem_vboth = _temp_mib(vboth, batch)
+        rows.append((str(args.batch), "detection + penalty + gradient, vmap", *t_vboth, args.batch))
     mboth = jax.jit(lambda b: jax.lax.map(both, b))
     t_mboth = _times(lambda: mboth(batch), max(3, args.reps // 4))
     rows.append((str(args.batch), "detection + penalty + gradient, lax.map", *t_mboth, args.batch))
+    if args.quick:
+        mem_vboth = _temp_mib(mboth, batch)  # the lax.map form's buffers instead
 
     # Unfiltered detection (no body parts: every non-adjacent pair counts), for reference.
     ucount = None

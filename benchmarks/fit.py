@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--quick",
         action="store_true",
-        help="B = 1, 4; collision at B = 4; 10 iterations; no 2-device run",
+        help="B = 1, 4; collision at B = 4; 2-device run at B = 4; 10 iterations",
     )
     ap.add_argument("--batches", default="1,4,16,64,256")
     ap.add_argument("--collision-batches", default=None, help="default: the same as --batches")
@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     if args.quick:
-        batches, cbatches, iters, repeat, sb = [1, 4], [4], 10, 1, 0
+        batches, cbatches, iters, repeat, sb = [1, 4], [4], 10, 1, 4
     else:
         batches = [int(x) for x in args.batches.split(",")]
         cbatches = [int(x) for x in (args.collision_batches or args.batches).split(",")]
@@ -257,8 +257,6 @@ def main(argv: list[str] | None = None) -> None:
         body += (f"\n\n2-device scaling (forced host devices, B = {sb}, no collision): one device "
                  f"{t1:.2f} s, two devices {t2:.2f} s, speed-up {t1 / t2:.2f}× "
                  f"(the host has {os.cpu_count()} cores shared by both devices).")  # fmt: skip
-    elif args.quick:
-        body += "\n\n2-device scaling: not run by --quick (two more compilations)."
     body += (
         f"\n\nWall time of this benchmark: {elapsed:.0f} s. Plot: `benchmarks/plots/fit_fps.png`."
     )

@@ -354,15 +354,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--budgets", type=str, default="5,10,20,30,60,120")
     p.add_argument("--methods", type=str, default=",".join(METHODS))
     p.add_argument("--repeat", type=int, default=5)
-    p.add_argument("--quick", action="store_true", help="budget 30, B = 8 only, 3 rounds")
+    p.add_argument("--quick", action="store_true", help="budget 30, B = 4 only, 2 rounds")
     p.add_argument("--no-write", action="store_true")
     a = p.parse_args(argv)
     if a.model is not None:
         _MODEL_PATH[0] = a.model
     budgets = [30] if a.quick else [int(x) for x in a.budgets.split(",")]
-    batch = 8 if a.quick else a.batch
+    batch = 4 if a.quick else a.batch
     if a.quick:
-        a.repeat = min(a.repeat, 3)
+        a.repeat = min(a.repeat, 2)
     methods = a.methods.split(",")
     stage_k = 30 if 30 in budgets else budgets[len(budgets) // 2]
     tols = (1e-2, 1e-4)
