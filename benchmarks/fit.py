@@ -258,10 +258,13 @@ def main(argv: list[str] | None = None) -> None:
                  f"{t1:.2f} s, two devices {t2:.2f} s, speed-up {t1 / t2:.2f}× "
                  f"(the host has {os.cpu_count()} cores shared by both devices).")  # fmt: skip
     body += (
-        f"\n\nWall time of this benchmark: {elapsed:.0f} s. Plot: `benchmarks/plots/fit_fps.png`."
+        f"\n\nWall time of this benchmark: {elapsed:.0f} s. Plot: `benchmarks/plots/"
+        f"{'fit_fps_quick' if args.quick else 'fit_fps'}.png`."
     )
     it = fit_options(iters).max_iters
-    plot(res, PLOTS / "fit_fps.png", f"SMPLify-X fit, {jax.devices()[0].platform}, {it} it/stage")
+    # --quick writes its own file, so the README's plot stays that of a full run
+    png = PLOTS / ("fit_fps_quick.png" if args.quick else "fit_fps.png")
+    plot(res, png, f"SMPLify-X fit, {jax.devices()[0].platform}, {it} it/stage")
     print(body)
     if not args.no_write:
         cmd = command_line("fit", argv)

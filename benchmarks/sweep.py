@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> None:
     plot_sensitivity(res, ax, title=f"Fig. A.7 sweep: {n} frames, {w} weight sets, one vmap")
     fig.tight_layout()
     PLOTS.mkdir(parents=True, exist_ok=True)
-    fig.savefig(PLOTS / "sweep.png", dpi=120)
+    name = "sweep_quick.png" if args.quick else "sweep.png"  # the README shows a full run's
+    fig.savefig(PLOTS / name, dpi=120)
     plt.close(fig)
     base_v2v = float(np.nanmean(res.v2v[0]) * 1000)
     body = (
@@ -80,7 +81,7 @@ def main(argv: list[str] | None = None) -> None:
         "Relative change of the mean v2v error (%; v2v after a similarity alignment of the "
         "fitted vertices to the true ones):\n\n"
         + res.table()
-        + f"\n\nWall time of this benchmark: {elapsed:.0f} s. Plot: `benchmarks/plots/sweep.png`."
+        + f"\n\nWall time of this benchmark: {elapsed:.0f} s. Plot: `benchmarks/plots/{name}`."
     )
     print(body)
     if not args.no_write:
