@@ -147,8 +147,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     n, iters = (4, 10) if args.quick else (args.frames, args.iters)
-    iters_text = ("the default budget (" if iters is None else "") + budget_text(fit_options(iters))
-    iters_text += ")" if iters is None else ""
+    iters_text = budget_text(fit_options(iters))
+    if iters is None:
+        iters_text = f"the default budget ({iters_text})"
     skip = set(args.skip.split(","))
     if args.quick:
         skip |= {"prior", "model", "part"}

@@ -647,7 +647,6 @@ def _enable_compile_cache(args: argparse.Namespace) -> None:
         _err(f"{path}: compile cache disabled ({err.strerror or err})")
         return
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

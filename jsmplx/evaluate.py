@@ -155,6 +155,17 @@ def infer_layout(num_joints: int) -> tuple[str, bool] | None:
     }.get(int(num_joints))
 
 
+#: The target groups (:func:`jsmplx.openpose.target_slices`) that make up each part.
+_PART_TARGETS: dict[str, tuple[str, ...]] = {
+    "body": ("body",),
+    "left_hand": ("left_hand",),
+    "right_hand": ("right_hand",),
+    "hands": ("left_hand", "right_hand"),
+    "face": ("face", "contour"),
+    "body_hands_face": ("body", "left_hand", "right_hand", "face", "contour"),
+}
+
+
 def part_joint_indices(
     kind: str = "smplx", use_face_contour: bool = False
 ) -> dict[str, np.ndarray]:
@@ -174,15 +185,7 @@ def part_joint_indices(
         idx = np.concatenate([jmap[sl[n]] for n in names if n in sl])
         return np.unique(idx[idx >= 0]).astype(np.int64)
 
-    face = ("face", "contour")
-    out = {
-        "body": pick("body"),
-        "left_hand": pick("left_hand"),
-        "right_hand": pick("right_hand"),
-        "hands": pick("left_hand", "right_hand"),
-        "face": pick(*face),
-        "body_hands_face": pick("body", "left_hand", "right_hand", *face),
-    }
+    out = {part: pick(*names) for part, names in _PART_TARGETS.items()}
     out["all"] = out["body_hands_face"]
     return out
 
@@ -213,15 +216,8 @@ def target_part_indices(
         idx = np.concatenate([np.arange(len(pm))[sl[n]] for n in names if n in sl])
         return idx[ok[idx]]
 
-    face = ("face", "contour")
-    parts = {
-        "body": pick("body"),
-        "left_hand": pick("left_hand"),
-        "right_hand": pick("right_hand"),
-        "hands": pick("left_hand", "right_hand"),
-        "face": pick(*face),
-    }
-    every = pick("body", "left_hand", "right_hand", *face)
+    parts = {part: pick(*names) for part, names in _PART_TARGETS.items()}
+    every = parts["body_hands_face"]
     _, first = np.unique(gm[every], return_index=True)
     parts["body_hands_face"] = parts["all"] = np.sort(every[first])
     return np.maximum(pm, 0).astype(np.int64), np.maximum(gm, 0).astype(np.int64), parts
