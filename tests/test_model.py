@@ -31,6 +31,11 @@ def cases(golden):
     return dict(np.load(golden / "smplx_cases.npz"))
 
 
+def _meta_cases(folder):
+    meta = json.loads((folder / "smplx_cases.json").read_text())
+    return meta, dict(np.load(folder / "smplx_cases.npz"))
+
+
 def _params(cases, name, rows=slice(None), dtype=jnp.float32):
     return jsmplx.SMPLXParams(
         **{k: jnp.asarray(cases[f"{name}/{k}"][rows], dtype) for k in PARAM_KEYS}
@@ -39,9 +44,10 @@ def _params(cases, name, rows=slice(None), dtype=jnp.float32):
 
 @pytest.mark.parametrize("filename", ["model.npz", "model.pkl"])
 @pytest.mark.parametrize("config", ["smplify", "full", "pca6_contour"])
-def test_golden(golden, meta, cases, filename, config):
+def test_golden(golden_set, filename, config):
+    meta, cases = _meta_cases(golden_set)
     cfg = meta["configs"][config]
-    model = jsmplx.load_model(golden / filename, vertex_ids=meta["vertex_ids"], **cfg)
+    model = jsmplx.load_model(golden_set / filename, vertex_ids=meta["vertex_ids"], **cfg)
     out = jax.jit(jax.vmap(jsmplx.forward, in_axes=(None, 0)))(model, _params(cases, config))
     for key in ("vertices", "joints", "full_pose"):
         want = cases[f"{config}/{key}"]
@@ -91,7 +97,7 @@ def test_grad_matches_finite_differences(model64, cases, group):
     p = _params(cases, "pca6_contour", rows=0, dtype=jnp.float64)
     rng = np.random.default_rng(0)
     w_j = jnp.asarray(rng.normal(size=(144, 3)))
-    w_v = jnp.asarray(rng.normal(size=(2000, 3)))
+    w_v = jnp.asarray(rng.normal(size=model64.v_template.shape))
 
     def loss(x):
         q = eqx_replace(p, group, x)
@@ -311,7 +317,8 @@ def test_missing_key_and_wrong_shape(golden, meta, tmp_path):
     raw = dict(np.load(golden / "model.npz"))
     raw["weights"] = raw["weights"][:, :50]
     np.savez(tmp_path / "shape.npz", **raw)
-    with pytest.raises(jsmplx.ModelFileError, match=r"key 'weights' has shape \(2000, 50\)"):
+    msg = r"key 'weights' has shape \(128, 50\), expected \(128, 55\)"
+    with pytest.raises(jsmplx.ModelFileError, match=msg):
         jsmplx.load_model(tmp_path / "shape.npz", vertex_ids=meta["vertex_ids"])
     raw = dict(np.load(golden / "model.npz"))
     raw["kintree_table"] = raw["kintree_table"][:, :30]

@@ -72,16 +72,18 @@ def _np_decode(p: vposer.VPoserParams, z: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("dtype,tol", [(jnp.float64, 1e-5), (jnp.float32, 2e-5)])
 @pytest.mark.parametrize("version,name", [(1, "vposer_v1.pt"), (2, "vposer_v2.ckpt")])
-def test_golden_checkpoints_decode_and_encode(golden, no_torch, version, name, dtype, tol) -> None:
+def test_golden_checkpoints_decode_and_encode(
+    golden_set, no_torch, version, name, dtype, tol
+) -> None:
     """Both checkpoints load with torch blocked; decode/encode match the PyTorch outputs.
 
     Evaluated in float64 the difference is the reference's own float32 rounding (≤ 1e-5);
     in float32 both roundings add up (README of the golden data: ≤ 2e-5).
     """
-    params = vposer.load(golden / name, dtype=dtype)
+    params = vposer.load(golden_set / name, dtype=dtype)
     assert "torch" not in sys.modules
     assert params.version == version
-    d = np.load(golden / "vposer_cases.npz")
+    d = np.load(golden_set / "vposer_cases.npz")
     aa, rot = jax.vmap(vposer.decode, (None, 0))(params, jnp.asarray(d["z"], dtype))
     assert rot.shape == (16, 21, 3, 3) and aa.shape == (16, 21, 3)
     np.testing.assert_allclose(
