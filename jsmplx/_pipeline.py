@@ -33,11 +33,12 @@ import numpy as np
 from ._config import FitConfig
 from ._data import Batch, Failure, PersonRow, ScanResult, make_batches, scan_data_folder
 from ._openpose_io import num_targets
+from ._resume import REFIT_REASONS, Fingerprints, engine_id, stale_reasons
 from ._write import (
     MESH_CONVENTIONS,
     mesh_vertices,
-    outputs_exist,
     person_paths,
+    read_done_marker,
     write_json,
     write_person_result,
     write_png,
@@ -285,6 +286,9 @@ class RunSummary:
     persons_fitted: int = 0
     persons_skipped_existing: int = 0
     persons_failed: int = 0
+    persons_refit_changed: dict[str, int] = field(
+        default_factory=lambda: dict.fromkeys(REFIT_REASONS, 0)
+    )
     failures: list[Failure] = field(default_factory=list)
     skipped: list[dict[str, Any]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
@@ -308,6 +312,7 @@ class RunSummary:
                 "fitted": self.persons_fitted,
                 "skipped_existing": self.persons_skipped_existing,
                 "failed": self.persons_failed,
+                "refit_changed": self.persons_refit_changed,
             },
             "failures": [f.to_json() for f in self.failures],
             "skipped": self.skipped,
@@ -549,6 +554,7 @@ def run_fit(
     frame_failed: set[str] = set()
     frame_fitted: set[str] = set()
     progress = None
+    phase = "scan"  # where a Ctrl-C landed: scan, engine_init, fit, write (summary.json)
     try:
         t0 = time.perf_counter()
         scan: ScanResult = scan_data_folder(
@@ -578,11 +584,21 @@ def run_fit(
             fail(f)
         todo: list[PersonRow] = []
         done_before: set[tuple[str, int]] = set()
+        prints = Fingerprints(config, options, engine_id(engine_factory))
+        fingerprint = {(r.frame, r.person): prints.of(r) for r in scan.rows}
+        refit: list[dict[str, Any]] = []
         for r in scan.rows:
-            if not options.overwrite and outputs_exist(out, r.frame, r.person):
+            marker = None if options.overwrite else read_done_marker(out, r.frame, r.person)
+            why = [] if marker is None else stale_reasons(marker, fingerprint[r.frame, r.person])
+            if marker is not None and not why:
                 done_before.add((r.frame, r.person))
-            else:
-                todo.append(r)
+                continue
+            todo.append(r)
+            if why:  # complete outputs of other inputs or settings: refit, say why
+                refit.append({"frame": r.frame, "person": r.person, "reasons": why})
+                for k in why:
+                    summary.persons_refit_changed[k] += 1
+        summary.extra["refit"] = refit
         summary.persons_total = len(scan.rows) + sum(
             1 for f in scan.failures if f.person is not None
         )
@@ -592,6 +608,9 @@ def run_fit(
         summary.frames_skipped_existing = len(frames_with_rows - set(frames_todo))
         if done_before:
             log(f"resuming: {len(done_before)} persons already done (--overwrite to redo)")
+        if refit:
+            why_text = ", ".join(f"{k} {n}" for k, n in summary.persons_refit_changed.items() if n)
+            log(f"refitting {len(refit)} done persons: changed {why_text}")
         left = {fr: 0 for fr in frames_todo}
         for r in todo:
             left[r.frame] += 1
@@ -631,6 +650,7 @@ def run_fit(
         for batch in batches:
             g = batch.gender
             if g not in engines and g not in dead:
+                phase = "engine_init"
                 t0 = time.perf_counter()
                 try:
                     eng = engine_factory(
@@ -667,6 +687,7 @@ def run_fit(
                     frame_failed.add(row.frame)
                     person_done(row)
                 continue
+            phase = "fit"
             t0 = time.perf_counter()
             try:
                 results = list(engines[g].fit_batch(batch))
@@ -704,8 +725,10 @@ def run_fit(
                     )
                     person_done(row)
                     continue
+                phase = "write"
                 with _defer_interrupt():  # Ctrl-C lands after this person is complete
-                    if _write_one(options, row, res, out, images, timing, fail, log):
+                    fp = fingerprint[row.frame, row.person]
+                    if _write_one(options, row, res, out, images, timing, fail, log, fp):
                         summary.persons_fitted += 1
                         frame_fitted.add(row.frame)
                         summary.fitted.append(
@@ -719,6 +742,7 @@ def run_fit(
         summary.status = "complete"
     except KeyboardInterrupt:
         summary.status = "interrupted"
+        summary.extra["interrupted_in"] = phase
         log("interrupted: completed persons are kept; run again to resume")
     except BaseException as err:
         summary.status = "error"
@@ -740,8 +764,10 @@ def _write_one(
     timing: dict[str, float],
     fail: Callable[[Failure], None],
     log: Callable[[str], None],
+    fingerprint: dict[str, str] | None = None,
 ) -> bool:
-    """Render and write one person; any error becomes a failure (returns ``False``)."""
+    """Render and write one person (its done-marker records ``fingerprint``); any error
+    becomes a failure (returns ``False``)."""
     try:
         d = result_to_dict(res, row, options)
         faces = np.asarray(res.faces, np.int64)
@@ -782,7 +808,16 @@ def _write_one(
             timing["render_s"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         write_person_result(
-            out, row.frame, row.person, d, v_out, faces, overlay, side, write_ply=options.write_ply
+            out,
+            row.frame,
+            row.person,
+            d,
+            v_out,
+            faces,
+            overlay,
+            side,
+            write_ply=options.write_ply,
+            fingerprint=fingerprint,
         )
         timing["write_s"] += time.perf_counter() - t0
         return True

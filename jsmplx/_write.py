@@ -4,12 +4,15 @@ Every file is written to a temporary sibling (``.<name>.<random>.tmp``), flushed
 then renamed over the target with ``os.replace`` (atomic on POSIX and Windows), so a reader or
 an interrupted run never sees a half-written file. A person counts as done only when its
 done-marker exists — written last, listing the files written — and all those files are present.
+The marker also records the person's fingerprint (digests of its inputs and of the settings that
+shape the result, :mod:`jsmplx._resume`), so that a re-run can tell a current result from a
+stale one.
 
 Layout under the output folder (REFERENCE.md §8, names kept from the reference)::
 
     results/<image>/<person:03d>.pkl     plain dict of numpy arrays / floats / strings
     results/<image>/<person:03d>.npz     the same keys (strings as 0-d unicode arrays)
-    results/<image>/<person:03d>.done    done-marker (JSON: files, time)
+    results/<image>/<person:03d>.done    done-marker (JSON: files, time, fingerprint)
     meshes/<image>/<person:03d>.obj      (and .ply) the fitted mesh
     images/<image>/<person:03d>/output.png   overlay, the image's size
     images/<image>/<person:03d>/side.png     side view, same size
@@ -26,6 +29,7 @@ Mesh conventions (``mesh_convention``):
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import os
@@ -48,7 +52,11 @@ __all__ = [
     "write_mesh",
     "mesh_vertices",
     "person_paths",
+    "read_done_marker",
     "outputs_exist",
+    "file_digest",
+    "path_digest",
+    "json_digest",
     "write_person_result",
     "plain",
     "tmp_files",
@@ -222,20 +230,60 @@ def person_paths(
     }
 
 
-def outputs_exist(output_folder: str | pathlib.Path, image: str, person: int) -> bool:
-    """Whether a person's outputs are complete (resume check).
+def read_done_marker(
+    output_folder: str | pathlib.Path, image: str, person: int
+) -> dict[str, Any] | None:
+    """The parsed done-marker of a person whose outputs are complete, else ``None``.
 
-    True iff the done-marker exists, parses, and every file it lists is present. A run cut
-    short between files leaves no marker, so that person is redone.
+    ``None`` when the marker is missing or unreadable or any file it lists is missing (a run
+    cut short between files leaves no marker, so that person is redone).
     """
     paths = person_paths(output_folder, image, person)
     try:
         marker = json.loads(paths["done"].read_text("utf-8"))
         files = marker["files"]
     except (OSError, ValueError, KeyError, TypeError):
-        return False
+        return None
     root = pathlib.Path(output_folder)
-    return isinstance(files, list) and all((root / f).is_file() for f in files)
+    if not isinstance(files, list) or not all((root / str(f)).is_file() for f in files):
+        return None
+    return marker
+
+
+def outputs_exist(output_folder: str | pathlib.Path, image: str, person: int) -> bool:
+    """Whether a person's outputs are complete: its done-marker exists, parses, and every file
+    it lists is present (see :func:`read_done_marker`)."""
+    return read_done_marker(output_folder, image, person) is not None
+
+
+def file_digest(path: str | pathlib.Path) -> str:
+    """SHA-256 (hex) of a file's content, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def path_digest(path: str | pathlib.Path) -> str:
+    """SHA-256 (hex) of a file, or of a folder's files (relative names and contents, sorted);
+    ``"missing:<path>"`` when nothing is there (the reader of the path reports that error)."""
+    p = pathlib.Path(path)
+    if p.is_file():
+        return file_digest(p)
+    if not p.is_dir():
+        return f"missing:{p}"
+    h = hashlib.sha256()
+    for f in sorted(q for q in p.rglob("*") if q.is_file()):
+        h.update(f"{f.relative_to(p).as_posix()}\0{file_digest(f)}\0".encode())
+    return h.hexdigest()
+
+
+def json_digest(obj: Any) -> str:
+    """SHA-256 (hex) of ``obj`` as canonical JSON (sorted keys, plain values; see
+    :func:`plain`)."""
+    text = json.dumps(plain(obj), sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def write_person_result(
@@ -248,6 +296,7 @@ def write_person_result(
     overlay_png: np.ndarray | None,
     side_png: np.ndarray | None = None,
     write_ply: bool = True,
+    fingerprint: Mapping[str, str] | None = None,
 ) -> list[pathlib.Path]:
     """Write all files of one person, then its done-marker; returns the paths written.
 
@@ -255,7 +304,8 @@ def write_person_result(
     convention, see :func:`mesh_vertices`) with ``faces`` to ``.obj`` (and ``.ply``);
     ``overlay_png`` / ``side_png`` (uint8 images) to ``output.png`` / ``side.png``. ``None``
     parts are skipped. An existing done-marker is removed first, so a person being rewritten
-    is never reported done with a mix of old and new files.
+    is never reported done with a mix of old and new files. ``fingerprint`` (digests of the
+    person's inputs and settings, :func:`jsmplx._resume.Fingerprints.of`) goes into the marker.
     """
     paths = person_paths(output_folder, image_stem, person_idx)
     root = pathlib.Path(output_folder)
@@ -278,10 +328,12 @@ def write_person_result(
     if side_png is not None:
         write_png(paths["side"], side_png)
         written.append(paths["side"])
-    marker = {
+    marker: dict[str, Any] = {
         "files": [p.relative_to(root).as_posix() for p in written],
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
+    if fingerprint is not None:
+        marker["fingerprint"] = dict(fingerprint)
     write_json(paths["done"], marker)
     return written
 

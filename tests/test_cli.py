@@ -453,6 +453,8 @@ def test_interrupt_keeps_completed_and_resumes(
             str(out),
             "--engine",
             ENGINE,
+            "--focal-length",  # the resuming run below has the same settings
+            "200",
             "--batch-size",
             "1",
             "--no-progress",
