@@ -24,8 +24,9 @@ from PIL import Image
 
 from jsmplx import _write
 from jsmplx._cli import main
+from jsmplx._config import FitConfig
 from jsmplx._data import Batch
-from jsmplx._pipeline import EngineOptions, FitEngine, PersonResult
+from jsmplx._pipeline import EngineOptions, FitEngine, PersonResult, RunOptions, run_fit
 
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -436,6 +437,71 @@ def test_resume_skips_finished_persons(tmp_path: pathlib.Path) -> None:
     assert _fit(data, out, "-q") == 0 and FIT_LOG == [("good1", 1)]
     FIT_LOG.clear()
     assert _fit(data, out, "-q", "--overwrite") == 0 and len(FIT_LOG) == 4
+
+
+def _run_fit(data: pathlib.Path, out: pathlib.Path, **over: object) -> dict[str, object]:
+    """One run through the Python entry with the fake engine; returns summary.json. ``over``
+    sets :class:`RunOptions` fields, and :class:`FitConfig` fields prefixed ``cfg_``."""
+    cfg = FitConfig(focal_length=200.0, batch_size=2)
+    opts = RunOptions(data_folder=data, output_folder=out, progress=False, render=False)
+    for k, v in over.items():
+        if k.startswith("cfg_"):
+            setattr(cfg, k[4:], v)
+        else:
+            setattr(opts, k, v)
+    FIT_LOG.clear()
+    run_fit(opts, cfg, make_fake_engine, quiet=True)
+    return json.loads((out / "summary.json").read_text())
+
+
+def _refit(summary: dict[str, object]) -> tuple[set[tuple[str, int]], dict[str, int]]:
+    """(persons fitted by the run, ``persons.refit_changed``)."""
+    persons = summary["persons"]
+    assert isinstance(persons, dict)
+    return set(FIT_LOG), persons["refit_changed"]
+
+
+def test_resume_refits_exactly_the_persons_whose_inputs_or_settings_changed(
+    tmp_path: pathlib.Path,
+) -> None:
+    data, out = tmp_path / "data", tmp_path / "out"
+    _good_folder(data)
+    everyone = {("good0", 0), ("good1", 0), ("good1", 1), ("good2", 0)}
+    model, ckpt = tmp_path / "models", tmp_path / "vposer.npz"
+    model.mkdir()
+    (model / "SMPLX_NEUTRAL.npz").write_bytes(b"model v1")  # the fake engine reads neither
+    ckpt.write_bytes(b"prior v1")
+    files = {"model_folder": model, "vposer_ckpt": ckpt}
+    none = {"inputs": 0, "settings": 0, "unrecorded": 0}
+    assert _refit(_run_fit(data, out, **files)) == (everyone, none)
+    assert _refit(_run_fit(data, out, **files)) == (set(), none)
+    # another batch size only groups persons differently: nothing is stale
+    assert _refit(_run_fit(data, out, **files, cfg_batch_size=3)) == (set(), none)
+    # the inputs: one keypoint file (both its persons), one image's size
+    kp = data / "keypoints" / "good1_keypoints.json"
+    kp.write_text(kp.read_text().replace("0.9", "0.8", 1))
+    changed = {**none, "inputs": 2}
+    assert _refit(_run_fit(data, out, **files)) == ({("good1", 0), ("good1", 1)}, changed)
+    _png(data / "images" / "good0.png", 90, 60)
+    assert _refit(_run_fit(data, out, **files)) == ({("good0", 0)}, {**none, "inputs": 1})
+    # the settings: the model file, the prior checkpoint, the config, the mesh convention
+    all_settings = (everyone, {**none, "settings": 4})
+    (model / "SMPLX_NEUTRAL.npz").write_bytes(b"model v2")
+    assert _refit(_run_fit(data, out, **files)) == all_settings
+    ckpt.write_bytes(b"prior v2")
+    assert _refit(_run_fit(data, out, **files)) == all_settings
+    assert _refit(_run_fit(data, out, **files, cfg_num_pca_comps=6)) == all_settings
+    assert _refit(_run_fit(data, out, **files, mesh_convention="opengl")) == all_settings
+    assert _refit(_run_fit(data, out, **files, mesh_convention="opengl")) == (set(), none)
+    # a marker written before fingerprints existed; --overwrite refits all, counting nothing
+    marker = _write.person_paths(out, "good2", 0)["done"]
+    old = json.loads(marker.read_text())
+    marker.write_text(json.dumps({"files": old["files"], "time": old["time"]}))
+    s = _run_fit(data, out, **files, mesh_convention="opengl")
+    assert _refit(s) == ({("good2", 0)}, {**none, "unrecorded": 1})
+    assert s["refit"] == [{"frame": "good2", "person": 0, "reasons": ["unrecorded"]}]
+    s = _run_fit(data, out, **files, mesh_convention="opengl", overwrite=True)
+    assert _refit(s) == (everyone, none)
 
 
 def test_interrupt_keeps_completed_and_resumes(

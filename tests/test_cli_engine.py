@@ -1,7 +1,20 @@
-"""End to end through the command line with the real SMPLify-X engine (subprocess).
+"""End to end through the command line with the real SMPLify-X engine (subprocesses: float32
+without x64, as users run it).
 
-Small settings (2 frames, a few iterations, no collision) keep the run to one compilation; the
-fake-engine tests in test_cli.py cover robustness, resume and interrupts.
+One set-up (:func:`runs`) is shared by every test here, to pay for one compilation: two
+synthetic frames of the procedural body, the second with two people side by side, fitted at
+small settings (3 iterations per stage, no collision, batch size 2, so two batches) into a fresh
+compile cache, then re-run five times:
+
+1. ``demo`` on the prepared data folder (it fits what is there): compiles, fills the cache;
+2. ``fit`` with the same settings: resumes, fits nothing;
+3. one keypoint file edited: refits exactly that frame, from the persistent compile cache;
+4. ``--focal-length`` changed, Ctrl-C (a real SIGINT) once the first batch is written, while
+   the second batch is in its compiled call: exit 130, completed persons intact;
+5. the same command again: refits the rest.
+
+The fake-engine tests in test_cli.py cover the bad-input corpus, write interrupts and the
+other fingerprint parts (model file, checkpoint, image size, old markers).
 """
 
 from __future__ import annotations
@@ -10,18 +23,36 @@ import json
 import os
 import pathlib
 import pickle
+import re
+import signal
 import subprocess
 import sys
+import time
+from typing import Any
 
 import numpy as np
+import pytest
 import trimesh
 from PIL import Image
 
+from jsmplx import _write
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+SMALL = ["--maxiters", "3", "--no-collision", "--batch-size", "2", "--no-progress"]
+PERSONS = [("demo_00000", 0), ("demo_00001", 0), ("demo_00001", 1)]  # batches: 2 + 1 (padded)
+HIT = "Persistent compilation cache hit for 'jit_fit_rows'"
+COMPILED = "Finished XLA compilation of jit(fit_rows)"  # logged for a cache hit too
+
+
+def _compile_s(log: str) -> float:
+    """Seconds JAX spent getting the fit program (an XLA compilation or a cache load)."""
+    (sec,) = re.findall(r"Finished XLA compilation of jit\(fit_rows\) in ([0-9.]+) sec", log)
+    return float(sec)
 
 
 def _private_cache(tmp_path: pathlib.Path) -> dict[str, str]:
-    """Environment whose $JSMPLX_CACHE is a fresh folder sharing the generated models."""
+    """Environment whose $JSMPLX_CACHE is a fresh folder sharing the generated models; JAX
+    logs its compilations and persistent-cache hits (``JAX_LOG_COMPILES``)."""
     from jsmplx import synthetic
 
     synthetic.model_path()  # generated once per machine
@@ -30,25 +61,121 @@ def _private_cache(tmp_path: pathlib.Path) -> dict[str, str]:
     (cache / "models").symlink_to(synthetic.cache_dir(), target_is_directory=True)
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env["JSMPLX_CACHE"] = str(cache)
+    env["JAX_LOG_COMPILES"] = "1"
     return env
 
 
-def test_demo_and_fit_commands_with_the_real_engine(tmp_path):
-    out = tmp_path / "demo"
-    env = _private_cache(tmp_path)
-    cmd = [sys.executable, "-m", "jsmplx", "demo", "--frames", "2", "--output-folder", str(out),
-           "--maxiters", "3", "--no-collision", "--batch-size", "2", "--no-progress"]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    # the compiled programs were kept for the next run
-    xla = pathlib.Path(env["JSMPLX_CACHE"]) / "xla"
-    assert xla.is_dir() and any(xla.iterdir())
+def _write_frames(data: pathlib.Path) -> None:
+    """Two frames of two people side by side (exact keypoints, ground truth per person as
+    ``jsmplx evaluate`` reads it); the first frame keeps only its first person."""
+    from jsmplx import synthetic
+
+    frames = synthetic.make_frames(2, 3, persons=2, prefix="demo_")
+    synthetic.write_frames(frames, data)
+    for fr in frames:
+        folder = data / "ground_truth" / fr.name
+        folder.mkdir(parents=True)
+        for p in range(2):
+            gt = fr.ground_truth
+            np.savez(folder / f"{p:03d}.npz", joints_3d=gt["joints"][p, :127],
+                     vertices=gt["vertices"][p])  # fmt: skip
+    kp = data / "keypoints" / "demo_00000_keypoints.json"
+    content = json.loads(kp.read_text())
+    content["people"] = content["people"][:1]
+    kp.write_text(json.dumps(content))
+    (data / "ground_truth" / "demo_00000" / "001.npz").unlink()
+
+
+def _jsmplx(args: list[str], env: dict[str, str], log: pathlib.Path) -> subprocess.Popen[bytes]:
+    cmd = [sys.executable, "-m", "jsmplx", *args]
+    with open(log, "wb") as fh:  # a file, not a pipe: the compile log is long
+        return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT)
+
+
+def _run(args: list[str], env: dict[str, str], out: pathlib.Path, name: str) -> dict[str, Any]:
+    log = out.parent / f"{name}.log"
+    proc = _jsmplx(args, env, log)
+    code = proc.wait(timeout=900)
+    return _record(code, log, out)
+
+
+def _record(code: int, log: pathlib.Path, out: pathlib.Path) -> dict[str, Any]:
+    pkl = {p: _write.person_paths(out, *p)["pkl"] for p in PERSONS}
+    return {
+        "code": code,
+        "log": log.read_text(errors="replace"),
+        "summary": json.loads((out / "summary.json").read_text()),
+        "mtime": {p: f.stat().st_mtime_ns for p, f in pkl.items() if f.exists()},
+        "results": {p: _load(f) for p, f in pkl.items() if f.exists()},
+        "marker": {p: _write.read_done_marker(out, *p) for p in PERSONS},
+        "tmp": list(_write.tmp_files(out)),
+    }
+
+
+def _load(path: pathlib.Path) -> dict[str, Any]:
+    with open(path, "rb") as f:
+        return pickle.load(f)  # plain pickle: no jsmplx classes inside
+
+
+def _cache_entries(env: dict[str, str]) -> set[str]:
+    return {p.name for p in (pathlib.Path(env["JSMPLX_CACHE"]) / "xla").iterdir()}
+
+
+def _interrupt_after_first_batch(
+    args: list[str], env: dict[str, str], out: pathlib.Path, old: dict[Any, Any]
+) -> dict[str, Any]:
+    """Start a run, send SIGINT as soon as the first batch's two persons have new markers (the
+    second batch is then being fitted), wait for the exit."""
+    log = out.parent / "interrupted.log"
+    proc = _jsmplx(args, env, log)
+    first = PERSONS[:2]
+    deadline = time.monotonic() + 900
+    while time.monotonic() < deadline and proc.poll() is None:
+        markers = [_write.read_done_marker(out, *p) for p in first]
+        if all(m is not None and m != old[p] for m, p in zip(markers, first, strict=True)):
+            proc.send_signal(signal.SIGINT)
+            break
+        time.sleep(0.02)
+    code = proc.wait(timeout=900)
+    return _record(code, log, out)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    root = tmp_path_factory.mktemp("engine")
+    env = _private_cache(root)
+    out = root / "demo"
+    data = out / "data"
+    _write_frames(data)
+    fit = ["fit", "--data_folder", str(data), "--output_folder", str(out), *SMALL]
+    rec: dict[str, Any] = {"out": out, "data": data}
+    rec["first"] = _run(["demo", "--frames", "2", "--output-folder", str(out), *SMALL], env,
+                        out, "first")  # fmt: skip
+    rec["entries_first"] = _cache_entries(env)
+    rec["again"] = _run(fit, env, out, "again")
+    kp = data / "keypoints" / "demo_00000_keypoints.json"
+    content = json.loads(kp.read_text())
+    content["people"][0]["pose_keypoints_2d"][0] += 4.0  # nose 4 px to the right
+    kp.write_text(json.dumps(content))
+    rec["edited"] = _run(fit, env, out, "edited")
+    rec["entries_edited"] = _cache_entries(env)
+    focal = [*fit, "--focal-length", "4000"]
+    rec["interrupted"] = _interrupt_after_first_batch(focal, env, out, rec["edited"]["marker"])
+    rec["resumed"] = _run(focal, env, out, "resumed")
+    rec["entries_resumed"] = _cache_entries(env)
+    return rec
+
+
+def test_demo_command_fits_every_person(runs: dict[str, Any]) -> None:
+    first, out = runs["first"], runs["out"]
+    assert first["code"] == 0, first["log"][-3000:]
     report = json.loads((out / "report.json").read_text())
-    assert report["persons_fitted"] == 2 and report["failures"] == 0
+    assert report["persons_fitted"] == 3 and report["failures"] == 0
     assert np.isfinite(report["accuracy_mm"]["pa_mpjpe_body_mm"])
-    for stem in ("demo_00000", "demo_00001"):
-        with open(out / "results" / stem / "000.pkl", "rb") as f:
-            res = pickle.load(f)  # plain pickle: no jsmplx classes inside
+    assert first["summary"]["persons"]["refit_changed"] == {
+        "inputs": 0, "settings": 0, "unrecorded": 0}  # fmt: skip
+    for stem, person in PERSONS:
+        res = _load(_write.person_paths(out, stem, person)["pkl"])
         for key in ("camera_rotation", "camera_translation", "betas", "global_orient",
                     "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose", "reye_pose",
                     "expression", "body_pose", "body_pose_aa", "full_pose", "joints_3d",
@@ -56,17 +183,98 @@ def test_demo_and_fit_commands_with_the_real_engine(tmp_path):
             assert key in res, key
         assert np.asarray(res["body_pose"]).size == 32
         assert np.asarray(res["body_pose_aa"]).size == 63
-        mesh = trimesh.load(out / "meshes" / stem / "000.obj", process=False)
+        mesh = trimesh.load(out / "meshes" / stem / f"{person:03d}.obj", process=False)
         assert mesh.vertices.shape[0] > 10000
-        img = Image.open(out / "data" / "images" / f"{stem}.png")
-        overlay = Image.open(out / "images" / stem / "000" / "output.png")
+        img = Image.open(runs["data"] / "images" / f"{stem}.png")
+        overlay = Image.open(out / "images" / stem / f"{person:03d}" / "output.png")
         assert overlay.size == img.size
 
-    # `fit` on the same folder with the reference's underscore flags resumes: nothing redone
-    cmd = [sys.executable, "-m", "jsmplx", "fit", "--data_folder", str(out / "data"),
-           "--output_folder", str(out), "--maxiters", "3", "--no-collision", "--batch-size", "2",
-           "--no-progress"]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["persons_already_done"] == 2 if "persons_already_done" in summary else True
+
+def test_multi_person_frame_fits_each_person_to_its_own_keypoints(runs: dict[str, Any]) -> None:
+    data = runs["data"]
+    people = json.loads((data / "keypoints" / "demo_00001_keypoints.json").read_text())["people"]
+    fits = [runs["first"]["results"]["demo_00001", p] for p in range(2)]
+    err = np.zeros((2, 2))  # err[fit, keypoints of person]: mean body reprojection error, px
+    for p, res in enumerate(fits):
+        pose = np.asarray(people[p]["pose_keypoints_2d"]).reshape(25, 3)
+        np.testing.assert_allclose(res["keypoints_2d"][:25], pose, atol=1e-3)  # its own input
+        for q in range(2):
+            kp = fits[q]["keypoints_2d"][:25]
+            seen = kp[:, 2] > 0
+            err[p, q] = np.linalg.norm(res["joints_2d"][:25][seen] - kp[seen, :2], axis=1).mean()
+    # measured (3 iterations per stage): own 10.3 / 14.0 px, the other person's 309 / 319 px
+    assert err[0, 0] < 21.0 and err[1, 1] < 21.0, err
+    assert err[0, 1] > 205.0 and err[1, 0] > 205.0, err
+
+
+def test_rerun_with_the_same_inputs_and_settings_fits_nothing(runs: dict[str, Any]) -> None:
+    again = runs["again"]
+    assert again["code"] == 0, again["log"][-3000:]
+    persons = again["summary"]["persons"]
+    assert persons["skipped_existing"] == 3 and persons["fitted"] == 0
+    assert persons["refit_changed"] == {"inputs": 0, "settings": 0, "unrecorded": 0}
+    assert again["mtime"] == runs["first"]["mtime"]
+    assert again["summary"]["timing"]["engine_init_s"] == 0.0  # no engine was even built
+    assert HIT not in again["log"] and COMPILED not in again["log"]
+
+
+def test_editing_one_keypoint_file_refits_exactly_that_frame(runs: dict[str, Any]) -> None:
+    edited, before = runs["edited"], runs["again"]
+    assert edited["code"] == 0, edited["log"][-3000:]
+    s = edited["summary"]
+    assert [(f["frame"], f["person"]) for f in s["fitted"]] == [("demo_00000", 0)]
+    assert s["persons"]["refit_changed"] == {"inputs": 1, "settings": 0, "unrecorded": 0}
+    assert s["refit"] == [{"frame": "demo_00000", "person": 0, "reasons": ["inputs"]}]
+    assert s["persons"]["skipped_existing"] == 2
+    assert edited["mtime"][PERSONS[0]] != before["mtime"][PERSONS[0]]
+    for p in PERSONS[1:]:
+        assert edited["mtime"][p] == before["mtime"][p]
+    res = _load(_write.person_paths(runs["out"], "demo_00000", 0)["pkl"])
+    pose = json.loads((runs["data"] / "keypoints" / "demo_00000_keypoints.json").read_text())
+    assert res["keypoints_2d"][0, 0] == pytest.approx(pose["people"][0]["pose_keypoints_2d"][0])
+
+
+def test_second_run_reuses_the_persistent_compile_cache(runs: dict[str, Any]) -> None:
+    first, edited, resumed = runs["first"], runs["edited"], runs["resumed"]
+    assert HIT not in first["log"]  # fresh cache: compiled, and the program kept
+    assert any(n.startswith("jit_fit_rows-") for n in runs["entries_first"])
+    assert HIT in edited["log"]  # the next process loads it
+    assert runs["entries_edited"] == runs["entries_first"]  # nothing new was written
+    # measured (load average 7 on 2 cores): compilation 48.6 s, cache loads 0.75 and 1.7 s
+    assert _compile_s(edited["log"]) < _compile_s(first["log"]) / 5
+    # a new focal length is traced data, not a new program
+    assert HIT in resumed["log"] and runs["entries_resumed"] == runs["entries_first"]
+    assert _compile_s(resumed["log"]) < _compile_s(first["log"]) / 5
+
+
+def test_ctrl_c_during_a_compiled_call_keeps_completed_persons(runs: dict[str, Any]) -> None:
+    stop, before, out = runs["interrupted"], runs["edited"], runs["out"]
+    assert stop["code"] == 130, stop["log"][-3000:]
+    s = stop["summary"]
+    assert s["status"] == "interrupted" and s["exit_code"] == 130
+    assert s["interrupted_in"] == "fit"  # the signal landed in the second batch's fit
+    assert s["persons"]["fitted"] == 2
+    assert s["persons"]["refit_changed"] == {"inputs": 0, "settings": 3, "unrecorded": 0}
+    assert stop["tmp"] == []
+    for p in PERSONS[:2]:  # the first batch: complete, with the new focal length
+        assert _write.outputs_exist(out, *p)
+        assert stop["results"][p]["focal_length"] == 4000.0
+    last = PERSONS[2]  # interrupted: its earlier result and marker are untouched
+    assert stop["marker"][last] == before["marker"][last]
+    assert stop["mtime"][last] == before["mtime"][last]
+    assert stop["results"][last]["focal_length"] == 5000.0
+
+
+def test_changing_the_focal_length_refits_every_person(runs: dict[str, Any]) -> None:
+    done = runs["resumed"]
+    assert done["code"] == 0, done["log"][-3000:]
+    s = done["summary"]
+    assert [(f["frame"], f["person"]) for f in s["fitted"]] == [PERSONS[2]]
+    assert s["persons"]["refit_changed"] == {"inputs": 0, "settings": 1, "unrecorded": 0}
+    assert s["persons"]["skipped_existing"] == 2
+    focal = {p: r["focal_length"] for p, r in done["results"].items()}
+    assert focal == dict.fromkeys(PERSONS, 4000.0)  # with the interrupted run: all 3
+    settings = {m["fingerprint"]["settings"] for m in done["marker"].values()}
+    assert len(settings) == 1 and settings.isdisjoint(
+        m["fingerprint"]["settings"] for m in runs["first"]["marker"].values()
+    )
