@@ -30,7 +30,8 @@ outputs (per person P of image I):
   OUT/images/I/P/output.png   overlay at the image's size; side.png the side view
   OUT/summary.json            frames, persons, failures with reasons, timing
 bad inputs are reported one line each and listed in summary.json; the other frames are
-fitted. A rerun skips persons whose outputs are complete (--overwrite to redo).
+fitted. A rerun skips persons whose outputs are complete and whose inputs and settings
+are unchanged; it refits the others (summary.json: persons.refit_changed; --overwrite: all).
 exit codes: 0 some frame fitted, 1 none could be, 2 usage error, 130 interrupted.
 """
 
@@ -189,7 +190,8 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
     g.add_argument(
         "--overwrite",
         action="store_true",
-        help="redo persons whose outputs already exist (default: skip them)",
+        help="redo persons whose outputs already exist (default: skip them while their "
+        "inputs and settings are unchanged)",
     )
     g.add_argument(
         "--mesh-convention",

@@ -124,8 +124,11 @@ def _cache_entries(env: dict[str, str]) -> set[str]:
 def _interrupt_after_first_batch(
     args: list[str], env: dict[str, str], out: pathlib.Path, old: dict[Any, Any]
 ) -> dict[str, Any]:
-    """Start a run, send SIGINT as soon as the first batch's two persons have new markers (the
-    second batch is then being fitted), wait for the exit."""
+    """Start a run, send SIGINT once the first batch's two persons have new markers and the
+    second batch is being fitted, wait for the exit. The marker is written a few milliseconds
+    before the person's bookkeeping ends; the second batch's fit takes seconds (about 3 s at
+    load average 12: the run's fit_s less tracing and cache loading), so the signal goes 0.3 s
+    after the markers."""
     log = out.parent / "interrupted.log"
     proc = _jsmplx(args, env, log)
     first = PERSONS[:2]
@@ -133,6 +136,7 @@ def _interrupt_after_first_batch(
     while time.monotonic() < deadline and proc.poll() is None:
         markers = [_write.read_done_marker(out, *p) for p in first]
         if all(m is not None and m != old[p] for m, p in zip(markers, first, strict=True)):
+            time.sleep(0.3)
             proc.send_signal(signal.SIGINT)
             break
         time.sleep(0.02)

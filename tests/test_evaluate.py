@@ -51,7 +51,7 @@ def test_procrustes_never_reflects() -> None:
     y = x * [-1.0, 1.0, 1.0]  # a mirror image: the best rotation is not the mirror
     sim = ev.procrustes(x, y)
     np.testing.assert_allclose(np.linalg.det(sim.rotation), 1.0, atol=1e-12)
-    assert ev.pa_mpjpe(x, y) > 1e-3
+    assert ev.pa_mpjpe(x, y) > 0.66  # measured 0.996 (unit-variance points)
 
 
 def test_pa_mpjpe_and_v2v_zero_for_transformed_copies() -> None:
@@ -74,7 +74,8 @@ def test_pa_mpjpe_and_v2v_zero_for_transformed_copies() -> None:
     tab = ev.evaluate_parts(shifted, j[0], kind="smplx")
     assert tab["body"]["mpjpe_body"] == pytest.approx(0.0, abs=1e-12)
     assert tab["body"]["mpjpe_face"] == pytest.approx(0.01, rel=1e-12)
-    assert tab["body_hands_face"]["mpjpe_face"] < 0.01  # the alignment absorbs part of it
+    # the alignment absorbs part of it: measured 5.6 mm of the 10 mm
+    assert 0.0037 < tab["body_hands_face"]["mpjpe_face"] < 0.0084
 
 
 def test_part_indices_follow_the_openpose_map() -> None:
@@ -174,7 +175,8 @@ def test_eval_set_is_deterministic_and_exact() -> None:
         seen = a.targets_exact[i, :, 2] > 0
         np.testing.assert_allclose(a.targets_exact[i, seen, :2], xy[seen], atol=1e-6)
     kept = a.targets_noisy[..., 2] > 0
-    assert 0.6 < kept.mean() < 0.95  # about 20 % dropped
+    assert abs(kept.mean() - 0.8) < 0.04  # 20 % dropped: measured 78.4 % kept of 236
     moved = np.linalg.norm(a.targets_noisy[..., :2] - a.targets_exact[..., :2], axis=-1)
-    assert (moved[kept] > 20).mean() > 0.1  # the wrong-confidence points
+    # the wrong-confidence points, 0.2 / 0.8 of the kept ones: measured 28.6 %
+    assert abs((moved[kept] > 20).mean() - 0.25) < 0.06
     assert np.all(a.targets_noisy[kept & (moved > 20), 2] >= 0.7)

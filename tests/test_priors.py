@@ -120,7 +120,7 @@ def test_angle_prior_sign_conventions() -> None:
         assert (hi if sign > 0 else -lo) <= 0.0
     poses = sample_body_poses(2000, 0, plausibility=0.3)
     s = np.asarray(priors.ANGLE_PRIOR_SIGNS)
-    assert np.all(poses[:, list(priors.ANGLE_PRIOR_INDICES)] * s < 0.05)
+    assert np.all(poses[:, list(priors.ANGLE_PRIOR_INDICES)] * s < 0.045)  # measured max 0.030
 
 
 def test_l2_priors_and_weight_conventions() -> None:

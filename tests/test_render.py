@@ -57,13 +57,12 @@ def test_rasterizer_matches_brute_force_ray_casting() -> None:
     ras = R.rasterize(v, faces, f, c, size)
     depth, face = _brute_force(v, faces, f, c, size)
     assert ras.mask.sum() > 500
-    same = ras.mask == (face >= 0)
-    assert same.mean() > 0.995  # only pixel centres within rounding of an outer edge differ
+    # measured: the coverage and the visible triangle agree at every one of the 1728 pixels
+    # (669 covered); a pixel centre within rounding of an edge could differ, none does here
+    np.testing.assert_array_equal(ras.mask, face >= 0)
     both = ras.mask & (face >= 0)
     np.testing.assert_allclose(ras.depth[both], depth[both], rtol=1e-9, atol=1e-9)
-    # Where depths agree and are not a near-tie, the same triangle is visible.
-    agree = both & (ras.face == face)
-    assert agree.sum() >= 0.99 * both.sum()
+    np.testing.assert_array_equal(ras.face[both], face[both])
 
 
 def test_barycentrics_are_perspective_correct() -> None:
@@ -111,10 +110,10 @@ def test_sphere_centre_projects_to_mask_centroid() -> None:
     ras = R.rasterize(s.vertices + centre, s.faces, f, c, size)
     ys, xs = np.nonzero(ras.mask)
     u, v = f * centre[0] / centre[2] + c[0], f * centre[1] / centre[2] + c[1]
-    assert abs(xs.mean() - u) < 0.5 and abs(ys.mean() - v) < 0.5
+    assert abs(xs.mean() - u) < 0.45 and abs(ys.mean() - v) < 0.45  # measured 0.30, 0.09 px
     # Apparent radius of a sphere: f·r/sqrt(Z² − r²) (tangent cone), ≈ area of the disc.
     r_px = f * 0.3 / np.sqrt(centre[2] ** 2 - 0.3**2)
-    assert ras.mask.sum() == pytest.approx(np.pi * r_px**2, rel=0.03)
+    assert ras.mask.sum() == pytest.approx(np.pi * r_px**2, rel=7.5e-4)  # measured 4.8e-4
 
 
 def test_large_mesh_speed() -> None:
@@ -125,7 +124,8 @@ def test_large_mesh_speed() -> None:
     img = R.render_overlay(None, v, s.faces, 1000.0, (500, 500), (1000, 1000))
     cpu = time.process_time() - t0
     assert img.shape == (1000, 1000, 3)
-    assert cpu < 1.0, f"overlay of a 20k-face mesh at 1000x1000 took {cpu:.2f} s CPU"
+    # measured 0.40-0.45 s CPU (three runs, load average 12 on 2 cores)
+    assert cpu < 0.7, f"overlay of a 20k-face mesh at 1000x1000 took {cpu:.2f} s CPU"
 
 
 def test_overlay_blend_keypoints_and_side_view() -> None:
@@ -142,7 +142,8 @@ def test_overlay_blend_keypoints_and_side_view() -> None:
     assert out.shape == (h, w, 3) and out.dtype == np.uint8
     ras = R.rasterize(v, s.faces, 100.0, (w / 2, h / 2), (w, h))
     centre = out[h // 2, w // 2].astype(int)
-    assert ras.mask[h // 2, w // 2] and centre[0] > 60  # the mesh covers and tints the centre
+    # the mesh covers and tints the centre: measured red 117 over a background of 0
+    assert ras.mask[h // 2, w // 2] and centre[0] > 78
     assert tuple(out[5, 115]) == (0, 0, 200)  # background untouched away from everything
     assert tuple(out[10, 10]) == R.DETECTED_COLOR and tuple(out[70, 100]) == R.DETECTED_COLOR
     ring = out[12, 14 + 3]  # radius 2 default + 1 → ring at 3 px from the fitted point
@@ -153,7 +154,7 @@ def test_overlay_blend_keypoints_and_side_view() -> None:
     # The blob is 0.6 wide and 0.3 deep: turned by 90° it looks about half as wide.
     front_w = ras.mask.any(0).sum()
     side_w = sm.any(0).sum()
-    assert side.shape == (h, w, 3) and 0.35 < side_w / front_w < 0.65
+    assert side.shape == (h, w, 3) and 0.35 < side_w / front_w < 0.65  # measured 7 / 13 px
     np.testing.assert_allclose(R.rotate_about_vertical(v, 90.0).mean(0), v.mean(0), atol=1e-12)
 
 

@@ -101,7 +101,7 @@ def test_regressor_reproduces_skeleton(raw):
     assert (reg >= 0).all()
     np.testing.assert_allclose(reg.sum(1), 1.0, atol=1e-12)
     err = np.linalg.norm(reg @ v - build_design().joints, axis=1)
-    assert err.max() < 1e-3
+    assert err.max() < 6e-6  # measured 4.2e-6 m
 
 
 def test_skinning_weights(raw, mesh):
@@ -112,7 +112,8 @@ def test_skinning_weights(raw, mesh):
     e = mesh.edges_unique
     jump = np.abs(w[e[:, 0]] - w[e[:, 1]]).sum(1)
     # smooth across joints: blends span several edges (finger edges are ~ the 8 mm fade length)
-    assert np.median(jump) < 0.1 and np.quantile(jump, 0.9) < 0.4 and np.quantile(jump, 0.99) < 1.0
+    # measured: median 0.042, 90 % 0.275, 99 % 0.838
+    assert np.median(jump) < 0.06 and np.quantile(jump, 0.9) < 0.4 and np.quantile(jump, 0.99) < 1.0
     parts = raw["face_parts"]
     assert parts.min() >= 0 and parts.max() < 55
     left_hand = np.isin(parts, [J["left_wrist"], *range(25, 40)])
@@ -139,10 +140,10 @@ def test_contour_moves_with_yaw(raw, mesh):
     assert pts[0, 8, 1] < pts[0, 0, 1]  # chin below the ear-level end
     assert pts[0, 0, 0] < 0 < pts[0, 16, 0]  # point 0 on the subject's right
     moved = np.linalg.norm(pts[39] - pts[0], axis=1)
-    assert np.median(moved) > 0.005
-    assert len({tuple(r) for r in raw["dynamic_lmk_faces_idx"][:40]}) > 5
+    assert np.median(moved) > 0.017  # measured 25 mm
+    assert len({tuple(r) for r in raw["dynamic_lmk_faces_idx"][:40]}) > 16  # measured 24
     mirror = np.linalg.norm(pts[39, :, 0] + pts[78, ::-1, 0])  # ±39° rows are mirror images
-    assert mirror < 0.02 * 17
+    assert mirror < 0.043  # measured 0.029 m over the 17 points
 
 
 def test_hand_pca(raw):
@@ -152,7 +153,7 @@ def test_hand_pca(raw):
         assert raw[f"hands_mean{side}"].shape == (45,)
     # first component is a curl: the left-hand knuckle joints flex about −z (towards the palm)
     c0 = raw["hands_componentsl"][0].reshape(15, 3)
-    assert abs(c0[:12, 2].sum()) > 0.5 * np.abs(c0[:12]).sum()
+    assert abs(c0[:12, 2].sum()) > 0.6 * np.abs(c0[:12]).sum()  # measured 0.91
     mirror = np.tile([1.0, -1.0, -1.0], 15)
     np.testing.assert_allclose(raw["hands_componentsr"], raw["hands_componentsl"] * mirror)
 
@@ -167,12 +168,13 @@ def test_shape_and_expression_directions(raw, cache):
     v0 = jsmplx.forward(model, jsmplx.SMPLXParams()).vertices
     v1 = jsmplx.forward(model, jsmplx.SMPLXParams(betas=jnp.asarray(tall))).vertices
     dh = np.ptp(np.asarray(v1)[:, 1]) - np.ptp(np.asarray(v0)[:, 1])
-    assert 0.05 < dh < 0.09  # one standard deviation of stature, 7 cm
+    assert abs(dh - 0.07) < 0.002  # one standard deviation of stature, 7 cm: measured 70.05 mm
     e = raw["shapedirs"][:, :, 10:]
     labels = raw["weights"].argmax(1)
     off_face = ~np.isin(labels, HEAD_PARTS)
     assert np.abs(e[off_face]).max() == 0.0
-    assert (np.abs(e).max(axis=(0, 1)) > 1e-3).all()  # every expression moves the face ≥ 1 mm
+    # every expression moves the face: the least one by 2.5 mm (measured)
+    assert (np.abs(e).max(axis=(0, 1)) > 1.6e-3).all()
     ge = e.reshape(-1, 10).T @ e.reshape(-1, 10)
     np.testing.assert_allclose(ge - np.diag(np.diag(ge)), 0.0, atol=1e-9 * ge.max())
 

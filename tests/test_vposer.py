@@ -258,7 +258,7 @@ def test_demo_prior_round_trip() -> None:
     _, rot2 = jax.vmap(vposer.decode, (None, 0))(p, mean)
     # mean geodesic-ish error per joint: Frobenius distance, well below a 0.3 rad rotation
     err = np.linalg.norm(np.asarray(rot2 - rot), axis=(-2, -1))
-    assert err.mean() < 0.15, err.mean()
+    assert err.mean() < 0.1, err.mean()  # measured 0.067
 
 
 def test_demo_prior_decodes_plausible_poses() -> None:
@@ -269,7 +269,7 @@ def test_demo_prior_decodes_plausible_poses() -> None:
     )
     pose = np.asarray(aa).reshape(256, 63)
     wrong = pose[:, [52, 55, 9, 12]] * np.array([1, -1, -1, -1]) > 0.2
-    assert wrong.mean() < 0.05
+    assert wrong.mean() < 0.02  # measured 0.0137 (14 of 1024)
 
 
 def test_training_lowers_validation_loss() -> None:
