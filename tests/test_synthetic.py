@@ -238,7 +238,7 @@ def test_frames_reproject_exactly(cache, tmp_path):
                 assert vis.mean() > 0.9
                 np.testing.assert_array_equal(got[vis, :2], w[vis])
     img = frames[0].image
-    assert img.shape == (240, 320, 3) and img.std() > 5
+    assert img.shape == (240, 320, 3) and img.std() > 26  # a rendered scene: measured 39.8
 
 
 def test_frames_noise_drop_occlusion(cache):
@@ -260,4 +260,4 @@ def test_frames_noise_drop_occlusion(cache):
     allc = np.concatenate(
         [np.array(fr.keypoints["people"][0]["hand_left_keypoints_2d"])[2::3] for fr in frames]
     )
-    assert 0.05 < (allc == 0).mean() < 0.9
+    assert 0.095 < (allc == 0).mean() < 0.21  # dropped or occluded: measured 14.3 %

@@ -280,11 +280,12 @@ def test_training_lowers_validation_loss() -> None:
     res = vposer.train(data, cfg, progress=False)
     vals = [h["val_total"] for h in res.history]
     assert len(vals) == 4
-    assert vals[-1] < 0.9 * vals[0]
+    assert vals[-1] < 0.9 * vals[0]  # measured 0.645 (107.4 → 69.3)
     assert res.best_val_loss == min(vals)
     assert [h["lr"] for h in res.history] == pytest.approx([1e-3, 1e-3, 5e-4, 5e-4])
     # eval mode after training is consistent: the running statistics track the data
-    np.testing.assert_allclose(res.params.enc_bn1.running_mean, data.mean(0), atol=0.1)
+    # measured: 0.045 at most
+    np.testing.assert_allclose(res.params.enc_bn1.running_mean, data.mean(0), atol=0.07)
 
 
 def test_losses_are_zero_for_a_perfect_reconstruction(random_params) -> None:
