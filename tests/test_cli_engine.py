@@ -244,7 +244,8 @@ def test_second_run_reuses_the_persistent_compile_cache(runs: dict[str, Any]) ->
     assert any(n.startswith("jit_fit_rows-") for n in runs["entries_first"])
     assert HIT in edited["log"]  # the next process loads it
     assert runs["entries_edited"] == runs["entries_first"]  # nothing new was written
-    # measured (load average 7 on 2 cores): compilation 48.6 s, cache loads 0.75 and 1.7 s
+    # measured on 2 shared cores: compilation 48.6 s, cache loads 0.75-1.7 s (load average 7);
+    # 163 s and 2.8-7.9 s (load average 20)
     assert _compile_s(edited["log"]) < _compile_s(first["log"]) / 5
     # a new focal length is traced data, not a new program
     assert HIT in resumed["log"] and runs["entries_resumed"] == runs["entries_first"]
