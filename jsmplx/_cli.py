@@ -22,12 +22,15 @@ __all__ = ["main", "build_parser"]
 _EPILOG_FIT = """\
 inputs:
   DATA/keypoints/<stem>_keypoints.json   OpenPose JSON, 0..many people (hands/face optional)
+  DATA/keypoints/<stem>.json             or MMPose / plain {"people": [{"keypoints": ...}]}
+                                         (COCO-17, COCO-WholeBody-133; see --keypoint-format)
   DATA/images/<stem>.png|.jpg|.jpeg      the image (its size is needed; else --image-size)
 outputs (per person P of image I):
   OUT/results/I/P.pkl, .npz   parameters (reference keys + body_pose_aa, full_pose,
                               joints_3d, vertices, focal_length, loss, gender)
   OUT/meshes/I/P.obj, .ply    the mesh (camera coordinates; see --mesh-convention)
   OUT/images/I/P/output.png   overlay at the image's size; side.png the side view
+  OUT/images/I/scene.png      all fitted persons of the image in one picture
   OUT/summary.json            frames, persons, failures with reasons, timing
 bad inputs are reported one line each and listed in summary.json; the other frames are
 fitted. A rerun skips persons whose outputs are complete (--overwrite to redo).
@@ -42,6 +45,12 @@ def _str2bool(v: str) -> bool:
     if s in ("0", "false", "no", "off"):
         return False
     raise argparse.ArgumentTypeError(f"expected true/false, got {v!r}")
+
+
+def _keypoint_formats() -> list[str]:
+    from .keypoints import FORMATS
+
+    return list(FORMATS)
 
 
 def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
@@ -186,6 +195,15 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
             default=None,
             help="keypoint sub-folder of the data folder (default: keypoints)",
         )
+        g.add_argument(
+            "--keypoint-format",
+            "--keypoint_format",
+            dest="keypoint_format",
+            default=None,
+            choices=_keypoint_formats(),
+            help="format of the keypoint files (default: detected per file: OpenPose "
+            "BODY_25 / COCO-18 JSON, or by the keypoint count of MMPose / plain files)",
+        )
     g.add_argument(
         "--overwrite",
         action="store_true",
@@ -220,14 +238,6 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
         action="store_false",
         help="do not keep compiled programs between runs (default: kept in "
         "$JSMPLX_CACHE/xla or ~/.cache/jsmplx/xla, unless JAX_COMPILATION_CACHE_DIR is set)",
-    )
-    g = p.add_argument_group("plug-ins (advanced)")
-    g.add_argument(
-        "--engine",
-        default=None,
-        metavar="MODULE:FACTORY",
-        help="fitting engine factory (default: jsmplx._engine:make_engine); see "
-        "jsmplx._pipeline.FitEngine",
     )
 
 
@@ -291,12 +301,6 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
         help="output folder; the synthetic data go to O/data (default: demo_output)",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed of the synthetic frames")
-    p.add_argument(
-        "--synthetic",
-        default=None,
-        metavar="MODULE:WRITER",
-        help="synthetic-data writer (advanced; default: jsmplx._demo:write_demo_frames)",
-    )
     _add_fit_options(p, demo=True)
 
     p = sub.add_parser(
@@ -429,19 +433,11 @@ def _optional_path(cli: str | None, cfg_value: Any, what: str) -> pathlib.Path |
     return None
 
 
-def _engine_factory(spec: str | None) -> Any:
-    from ._pipeline import DEFAULT_ENGINE, load_callable
+def _default_engine_factory(options: Any) -> Any:
+    """The SMPLify-X engine (:func:`jsmplx._engine.make_engine`), imported when first needed."""
+    from ._engine import make_engine
 
-    try:
-        return load_callable(spec or DEFAULT_ENGINE)
-    except Exception as err:  # noqa: BLE001 - a broken engine module fails the run, reported
-        first = next((ln for ln in str(err).splitlines() if ln.strip()), type(err).__name__)
-        message = f"fitting engine {spec or DEFAULT_ENGINE} unavailable: {first}"
-
-        def unavailable(_options: Any) -> Any:
-            raise RuntimeError(message)
-
-        return unavailable
+    return make_engine(options)
 
 
 def _run_options(args: argparse.Namespace, run: dict[str, Any], data: str, out: str) -> Any:
@@ -474,10 +470,11 @@ def _run_options(args: argparse.Namespace, run: dict[str, Any], data: str, out: 
         progress=args.progress,
         img_folder=pick("img_folder", "images"),
         keyp_folder=pick("keyp_folder", "keypoints"),
+        keypoint_format=pick("keypoint_format", None),
     )
 
 
-def _cmd_fit(args: argparse.Namespace) -> int:
+def _cmd_fit(args: argparse.Namespace, engine_factory: Any) -> int:
     from ._config import ConfigError
     from ._pipeline import EXIT_USAGE, run_fit
 
@@ -498,22 +495,15 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         _err("fit: --image-size needs two positive integers W H")
         return EXIT_USAGE
     opts = _run_options(args, run, str(data), str(out))
-    summary = run_fit(opts, cfg, _engine_factory(args.engine), quiet=args.quiet)
+    summary = run_fit(opts, cfg, engine_factory, quiet=args.quiet)
     return summary.exit_code
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
+def _cmd_demo(args: argparse.Namespace, engine_factory: Any, demo_writer: Any) -> int:
     import time
 
     from ._config import ConfigError
-    from ._pipeline import (
-        DEFAULT_DEMO_DATA,
-        EXIT_NOTHING_FITTED,
-        EXIT_USAGE,
-        load_callable,
-        run_evaluate,
-        run_fit,
-    )
+    from ._pipeline import EXIT_USAGE, run_evaluate, run_fit
     from ._write import atomic_write_bytes, write_json
 
     try:
@@ -527,11 +517,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     out = pathlib.Path(args.output_folder)
     data = out / "data"
     if args.overwrite or not (data / "keypoints").is_dir():
-        try:
-            writer = load_callable(args.synthetic or DEFAULT_DEMO_DATA)
-        except ImportError as err:
-            _err(f"demo: synthetic data writer unavailable: {err}")
-            return EXIT_NOTHING_FITTED
+        if demo_writer is None:
+            from ._demo import write_demo_frames as demo_writer
+        writer = demo_writer
         t0 = time.perf_counter()
         writer(data, args.frames, seed=args.seed, focal_length=cfg.focal_length)
         if not args.quiet:
@@ -540,7 +528,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 f"({time.perf_counter() - t0:.1f} s)"
             )
     opts = _run_options(args, {}, str(data), str(out))
-    summary = run_fit(opts, cfg, _engine_factory(args.engine), quiet=args.quiet)
+    summary = run_fit(opts, cfg, engine_factory, quiet=args.quiet)
     evaluation = run_evaluate(out, data / "ground_truth", quiet=args.quiet)
     t = summary.timing
     report = {
@@ -649,9 +637,20 @@ def _enable_compile_cache(args: argparse.Namespace) -> None:
     jax.config.update("jax_compilation_cache_dir", str(path))
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(
+    argv: Sequence[str] | None = None,
+    *,
+    engine_factory: Any = None,
+    demo_writer: Any = None,
+) -> int:
     """Entry point of the ``jsmplx`` console script and ``python -m jsmplx``; returns the exit
-    code (see the module docstring)."""
+    code (see the module docstring).
+
+    ``engine_factory`` (a :data:`jsmplx.EngineFactory`: ``EngineOptions -> FitEngine``) replaces
+    the SMPLify-X engine of ``fit`` / ``demo``, and ``demo_writer`` (a
+    :class:`jsmplx.DemoDataWriter`) the synthetic frames of ``demo``: Python objects passed in
+    the same process (tests pass a fake engine this way), never names to import."""
+    engine_factory = engine_factory or _default_engine_factory
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)
@@ -661,9 +660,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command in ("fit", "demo"):
         _enable_compile_cache(args)
     if args.command == "fit":
-        return _cmd_fit(args)
+        return _cmd_fit(args, engine_factory)
     if args.command == "demo":
-        return _cmd_demo(args)
+        return _cmd_demo(args, engine_factory, demo_writer)
     if args.command == "render":
         return _cmd_render(args)
     if args.command == "evaluate":

@@ -1,9 +1,11 @@
 """The data folder: frames, people to fit, failures, and fixed-size batches.
 
 Layout (the reference's): ``<data>/keypoints/<stem>_keypoints.json`` pairs with
-``<data>/images/<stem>.png|.jpg|.jpeg`` (case-insensitive). :func:`scan_data_folder` turns the
-folder into :class:`PersonRow` records (one per person to fit) and :class:`Failure` records (one
-per unusable file, frame or person) and never raises for bad input. :func:`make_batches` groups
+``<data>/images/<stem>.png|.jpg|.jpeg`` (case-insensitive); ``<stem>.json`` (what MMPose's
+inferencer writes) is read too when no ``<stem>_keypoints.json`` exists.
+:func:`scan_data_folder` turns the folder into :class:`PersonRow` records (one per person to
+fit) and :class:`Failure` records (one per unusable file, frame or person) and never raises for
+bad input. :func:`make_batches` groups
 rows of one gender into batches of exactly ``batch_size`` slots, padding the last one, so that a
 single compiled program serves the whole run.
 """
@@ -27,6 +29,7 @@ from ._openpose_io import (
 __all__ = [
     "IMAGE_SUFFIXES",
     "KEYPOINT_SUFFIX",
+    "OTHER_SUFFIX",
     "Failure",
     "PersonRow",
     "ScanResult",
@@ -42,6 +45,9 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 KEYPOINT_SUFFIX = "_keypoints.json"
 """OpenPose's file-name suffix: ``<stem>_keypoints.json``."""
+
+OTHER_SUFFIX = ".json"
+"""Other detectors' files (MMPose's ``pred_out_dir``): ``<stem>.json``."""
 
 
 @dataclass(frozen=True)
@@ -106,7 +112,9 @@ class ScanResult:
 
     ``frames`` lists every frame stem seen (sorted), ``rows`` the persons to fit,
     ``failures`` every unusable input, ``skipped`` persons left out on purpose (e.g. beyond
-    ``max_persons``), ``warnings`` one-line notes that rejected nothing.
+    ``max_persons``), ``warnings`` one-line notes that rejected nothing, ``repairs`` the
+    repaired keypoint values summed over all files (:class:`~jsmplx._openpose_io.FrameKeypoints`)
+    and ``formats`` how many files were read in each keypoint format.
     """
 
     frames: list[str] = field(default_factory=list)
@@ -114,6 +122,8 @@ class ScanResult:
     failures: list[Failure] = field(default_factory=list)
     skipped: list[dict[str, object]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    repairs: dict[str, int] = field(default_factory=dict)
+    formats: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -215,6 +225,7 @@ def scan_data_folder(
     max_persons: int | None = None,
     img_folder: str = "images",
     keyp_folder: str = "keypoints",
+    keypoint_format: str | None = None,
 ) -> ScanResult:
     """Find every frame of ``data_folder`` and turn it into persons to fit and failures.
 
@@ -246,13 +257,19 @@ def scan_data_folder(
             )
         )
         return res
-    kfiles = {
-        p.name[: -len(KEYPOINT_SUFFIX)]: p
-        for p in sorted(kdir.iterdir())
-        if p.name.endswith(KEYPOINT_SUFFIX)
-    }
+    kfiles: dict[str, pathlib.Path] = {}
+    for p in sorted(kdir.iterdir()):
+        if p.name.endswith(KEYPOINT_SUFFIX):
+            kfiles[p.name[: -len(KEYPOINT_SUFFIX)]] = p
+    for p in sorted(kdir.iterdir()):
+        if p.suffix.lower() == OTHER_SUFFIX and not p.name.endswith(KEYPOINT_SUFFIX):
+            kfiles.setdefault(p.stem, p)
     if not kfiles:
-        res.failures.append(Failure(str(kdir), f"no *{KEYPOINT_SUFFIX} files", "missing_folder"))
+        res.failures.append(
+            Failure(
+                str(kdir), f"no *{KEYPOINT_SUFFIX} (or *{OTHER_SUFFIX}) files", "missing_folder"
+            )
+        )
     res.frames = sorted(set(kfiles) | set(images))
     for stem in res.frames:
         kpath = kfiles.get(stem)
@@ -296,13 +313,17 @@ def scan_data_folder(
                 continue
             size = (int(image_size_fallback[0]), int(image_size_fallback[1]))
         try:
-            fk: FrameKeypoints = read_keypoints(kpath)
+            fk: FrameKeypoints = read_keypoints(kpath, keypoint_format)
         except KeypointError as err:
             res.failures.append(
                 Failure(str(kpath), _strip_path(str(err), str(kpath)), err.kind, frame=stem)
             )
             continue
         res.warnings.extend(fk.warnings)
+        for key, n in fk.repairs.items():
+            res.repairs[key] = res.repairs.get(key, 0) + n
+        if fk.keypoint_format:
+            res.formats[fk.keypoint_format] = res.formats.get(fk.keypoint_format, 0) + 1
         for err in fk.errors:
             res.failures.append(
                 Failure(

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import importlib
 import pathlib
 import signal
 import sys
@@ -49,14 +48,13 @@ __all__ = [
     "EngineOptions",
     "EngineFactory",
     "DemoDataWriter",
-    "DEFAULT_ENGINE",
-    "DEFAULT_DEMO_DATA",
     "RunOptions",
     "RunSummary",
-    "load_callable",
     "result_to_dict",
     "run_fit",
     "run_render",
+    "write_scene",
+    "scene_path",
     "run_evaluate",
     "procrustes_align",
     "EXIT_OK",
@@ -73,13 +71,6 @@ EXIT_USAGE = 2
 """Bad command line or configuration."""
 EXIT_INTERRUPTED = 130
 """Interrupted (Ctrl-C); completed persons are intact."""
-
-DEFAULT_ENGINE = "jsmplx._engine:make_engine"
-"""``module:callable`` of the default :data:`EngineFactory` (the SMPLify-X engine)."""
-
-DEFAULT_DEMO_DATA = "jsmplx._demo:write_demo_frames"
-"""``module:callable`` of the default :class:`DemoDataWriter` used by ``jsmplx demo``."""
-
 
 # --------------------------------------------------------------------------------------------
 # The engine interface
@@ -216,29 +207,6 @@ class DemoDataWriter(Protocol):
         ...
 
 
-def load_callable(spec: str) -> Callable[..., Any]:
-    """Import ``"package.module:name"`` and return the attribute. Raises ``ImportError`` with
-    a one-line message when the module or the attribute does not exist."""
-    mod_name, sep, attr = spec.partition(":")
-    if not sep or not mod_name or not attr:
-        raise ImportError(f"{spec!r} is not of the form 'module:callable'")
-    try:
-        mod = importlib.import_module(mod_name)
-    except ModuleNotFoundError as err:
-        if err.name and (mod_name == err.name or mod_name.startswith(err.name + ".")):
-            raise ImportError(
-                f"module {mod_name} not found (is it installed / written yet?)"
-            ) from None
-        raise
-    try:
-        obj = getattr(mod, attr)
-    except AttributeError:
-        raise ImportError(f"module {mod_name} has no attribute {attr}") from None
-    if not callable(obj):
-        raise ImportError(f"{spec} is not callable")
-    return obj
-
-
 # --------------------------------------------------------------------------------------------
 # Options, summary
 # --------------------------------------------------------------------------------------------
@@ -250,7 +218,9 @@ class RunOptions:
 
     ``image_size`` is the ``(W, H)`` fallback for frames without a readable image;
     ``mesh_convention`` one of :data:`jsmplx._write.MESH_CONVENTIONS`; ``save_vertices`` keeps
-    the vertices in the result files; ``render`` writes overlays and side views.
+    the vertices in the result files; ``render`` writes overlays, side views and the scene
+    picture of each image; ``keypoint_format`` forces a format of
+    :data:`jsmplx.keypoints.FORMATS` (``None``: detected per file).
     """
 
     data_folder: pathlib.Path
@@ -269,6 +239,7 @@ class RunOptions:
     progress: bool = True
     img_folder: str = "images"
     keyp_folder: str = "keypoints"
+    keypoint_format: str | None = None
 
 
 @dataclass
@@ -431,6 +402,8 @@ def result_to_dict(
     d["image"] = row.frame
     d["person"] = int(row.person)
     d["keypoints_path"] = str(row.keypoint_path)
+    d["person_id"] = -1 if row.raw.person_id is None else int(row.raw.person_id)
+    d["keypoint_format"] = row.raw.keypoint_format
     d["image_path"] = "" if row.image_path is None else str(row.image_path)
     d["mesh_convention"] = conv
     for k, v in result.extras.items():
@@ -560,8 +533,11 @@ def run_fit(
             max_persons=options.max_persons,
             img_folder=options.img_folder,
             keyp_folder=options.keyp_folder,
+            keypoint_format=options.keypoint_format,
         )
         timing["scan_s"] = time.perf_counter() - t0
+        summary.extra["keypoint_formats"] = dict(scan.formats)
+        summary.extra["keypoint_repairs"] = dict(scan.repairs)
         summary.frames_total = len(scan.frames)
         summary.skipped = list(scan.skipped)
         summary.warnings = list(scan.warnings)
@@ -617,6 +593,11 @@ def run_fit(
 
         def person_done(row: PersonRow) -> None:
             left[row.frame] -= 1
+            if left[row.frame] == 0 and options.render:
+                t0 = time.perf_counter()
+                with _defer_interrupt():
+                    _scene_after_frame(out, row, images, log)
+                timing["render_s"] += time.perf_counter() - t0
             if left[row.frame] == 0 and progress is not None:
                 progress.update(1)
                 fitted = summary.persons_fitted
@@ -867,6 +848,74 @@ def _camera_vertices_from_files(
     return v, faces
 
 
+def scene_path(output_folder: pathlib.Path, image: str) -> pathlib.Path:
+    """``<output>/images/<image>/scene.png``: all fitted persons of one image in one picture."""
+    return pathlib.Path(output_folder) / "images" / image / "scene.png"
+
+
+def write_scene(
+    output_folder: pathlib.Path, image_stem: str, image: np.ndarray | None = None
+) -> pathlib.Path | None:
+    """Render the scene picture of one image from its saved results and write it atomically.
+
+    Every ``results/<image>/<person>.npz`` with its mesh is read back (so persons fitted by an
+    earlier, resumed run are included) and all are drawn into one z-buffer
+    (:func:`jsmplx._render.render_scene`) over ``image`` (grey when ``None`` or of another
+    size; ``None`` tries the image path saved in the results). Returns the path written, or
+    ``None`` when the image has no saved person.
+    """
+    from ._render import render_scene
+
+    out = pathlib.Path(output_folder)
+    meshes = []
+    cam: tuple[float, np.ndarray, tuple[int, int]] | None = None
+    saved_image = ""
+    for f in sorted((out / "results" / image_stem).glob("*.npz")):
+        with np.load(f, allow_pickle=False) as z:
+            npz = {k: z[k] for k in z.files}
+        obj = person_paths(out, image_stem, int(f.stem))["obj"]
+        if not obj.is_file():
+            continue
+        meshes.append(_camera_vertices_from_files(npz, obj))
+        if cam is None:
+            w, h = (int(x) for x in npz["image_size"])
+            cam = (float(npz["focal_length"]), np.asarray(npz["camera_center"]), (w, h))
+            saved_image = str(npz.get("image_path", ""))
+    if cam is None:
+        return None
+    focal, center, size = cam
+    if image is None and saved_image:
+        from ._render import load_image
+
+        try:
+            image = load_image(saved_image)
+        except Exception:  # noqa: BLE001 - the image moved or broke: grey background
+            image = None
+    if image is not None and (image.shape[1], image.shape[0]) != size:
+        image = None
+    path = scene_path(out, image_stem)
+    write_png(path, render_scene(image, meshes, focal, center, size))
+    return path
+
+
+def _scene_after_frame(
+    out: pathlib.Path, row: PersonRow, images: _ImageCache, log: Callable[[str], None]
+) -> None:
+    """The scene picture once the last person of ``row.frame`` is done; a problem is logged."""
+    try:
+        image = None
+        if row.image_path is not None:
+            try:
+                image = images.get(row.image_path)
+            except Exception:  # noqa: BLE001 - reported with the person's overlay already
+                image = None
+        write_scene(out, row.frame, image)
+    except KeyboardInterrupt:
+        raise
+    except Exception as err:  # noqa: BLE001 - a scene problem must not stop the run
+        log(f"{scene_path(out, row.frame)}: cannot write the scene ({_one_line(err)})")
+
+
 def run_render(
     output_folder: pathlib.Path,
     data_folder: pathlib.Path | None = None,
@@ -874,7 +923,8 @@ def run_render(
     quiet: bool = False,
     progress: bool = True,
 ) -> int:
-    """Re-render ``images/<image>/<person>/output.png`` and ``side.png`` from saved results.
+    """Re-render ``images/<image>/<person>/output.png`` and ``side.png`` from saved results,
+    then each image's ``scene.png`` (:func:`write_scene`).
 
     Reads ``results/<image>/<person>.npz`` (never unpickles) and the mesh from ``meshes/``;
     the background image is the path saved in the results, else
@@ -936,6 +986,21 @@ def run_render(
             return EXIT_INTERRUPTED
         except Exception as err:  # noqa: BLE001 - one bad result file does not stop the rest
             log(f"{f}: cannot render ({_one_line(err)})")
+    for image_stem in sorted({f.parent.name for f in files}):
+        try:
+            bg = None
+            if image_stem in imgs:
+                try:
+                    bg = load_image(imgs[image_stem])
+                except Exception:  # noqa: BLE001 - grey background
+                    bg = None
+            with _defer_interrupt():
+                write_scene(out, image_stem, bg)
+        except KeyboardInterrupt:
+            log("interrupted")
+            return EXIT_INTERRUPTED
+        except Exception as err:  # noqa: BLE001 - one bad image does not stop the rest
+            log(f"{scene_path(out, image_stem)}: cannot render the scene ({_one_line(err)})")
     log(f"rendered {n_ok} of {len(files)} persons")
     return EXIT_OK if n_ok else EXIT_NOTHING_FITTED
 

@@ -31,6 +31,8 @@ __all__ = [
     "draw_keypoints",
     "render_overlay",
     "render_side_view",
+    "render_scene",
+    "person_colors",
     "rotate_about_vertical",
     "MESH_COLOR",
     "DETECTED_COLOR",
@@ -356,3 +358,58 @@ def render_side_view(
     bg = np.broadcast_to(np.asarray(background, np.float64) / 255.0, rgb.shape)
     out = np.where(ras.mask[..., None], rgb, bg)
     return np.clip(np.round(out * 255.0), 0, 255).astype(np.uint8)
+
+
+def person_colors(n: int) -> np.ndarray:
+    """``(n, 3)`` distinct body colours (RGB in [0, 1]) for the persons of a scene: the
+    :data:`MESH_COLOR` first, then hues spaced by the golden angle at the same saturation."""
+    import colorsys
+
+    h0, s0, v0 = colorsys.rgb_to_hsv(*MESH_COLOR)
+    return np.asarray(
+        [colorsys.hsv_to_rgb((h0 + 0.381966 * i) % 1.0, max(s0, 0.45), v0) for i in range(n)]
+    ).reshape(n, 3)
+
+
+def render_scene(
+    image: np.ndarray | None,
+    meshes: list[tuple[np.ndarray, np.ndarray]],
+    focal: float | tuple[float, float],
+    center: tuple[float, float] | np.ndarray,
+    size: tuple[int, int] | None = None,
+    colors: np.ndarray | None = None,
+    alpha: float = 0.8,
+) -> np.ndarray:
+    """All persons of one image in one z-buffer, blended over ``image``: ``(H, W, 3)`` uint8.
+
+    ``meshes`` are ``(vertices (V_i, 3) camera frame, faces (F_i, 3))`` pairs seen by one camera
+    (``focal``, ``center``). The meshes are concatenated (faces offset by the vertices before
+    them) and rasterised once, so a nearer person hides a farther one pixel by pixel; each
+    person is shaded as in :func:`render_overlay` in its own colour (:func:`person_colors`).
+    """
+    if image is None:
+        if size is None:
+            raise ValueError("render_scene needs an image or a size")
+        image = np.full((int(size[1]), int(size[0]), 3), 128, np.uint8)
+    h, w = image.shape[:2]
+    base = image.astype(np.float64) / 255.0
+    if not meshes:
+        return np.array(image, np.uint8, copy=True)
+    verts, faces, owner = [], [], []
+    offset = 0
+    for i, (v, f) in enumerate(meshes):
+        v = np.asarray(v, np.float64).reshape(-1, 3)
+        f = np.asarray(f, np.int64).reshape(-1, 3)
+        verts.append(v)
+        faces.append(f + offset)
+        owner.append(np.full(f.shape[0], i))
+        offset += v.shape[0]
+    v_all, f_all, who = np.concatenate(verts), np.concatenate(faces), np.concatenate(owner)
+    ras = rasterize(v_all, f_all, focal, center, (w, h))
+    gray = shade(ras, v_all, f_all, color=(1.0, 1.0, 1.0))
+    cols = person_colors(len(meshes)) if colors is None else np.asarray(colors, np.float64)
+    m = ras.mask
+    rgb = np.zeros((h, w, 3))
+    rgb[m] = gray[m] * cols[who[ras.face[m]]]
+    blended = np.where(m[..., None], alpha * rgb + (1.0 - alpha) * base, base)
+    return np.clip(np.round(blended * 255.0), 0, 255).astype(np.uint8)
