@@ -88,7 +88,7 @@ def fit_options(iters: int | None = None, **kw: Any) -> Any:
     (so ``N = 150`` is the default budget and a small ``N`` shrinks every stage). ``kw`` are
     further FitOptions fields.
     """
-    from jsmplx._fit import FitOptions
+    from jsmplx import FitOptions
 
     d = FitOptions()
     if iters is not None:

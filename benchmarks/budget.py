@@ -17,10 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jsmplx
-from jsmplx import evaluate, openpose, synthetic, vposer
-from jsmplx._camera import project
-from jsmplx._fit import fit
-from jsmplx._objective import BodyPrior
+from jsmplx import BodyPrior, evaluate, fit, openpose, project, synthetic, vposer
 
 from ._common import append_results, command_line, fit_options
 

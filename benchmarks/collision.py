@@ -24,8 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jsmplx import collision as C
-from jsmplx.collision._bvh import _detect, level_capacities
-from jsmplx.collision._demo_body import demo_body
+from jsmplx.collision import demo_body, level_capacities
+from jsmplx.collision import find_collisions_with_level_counts as _detect
 
 from ._common import append_results, command_line, env_line
 

@@ -69,8 +69,7 @@ def run_config(model: Any, es: Any, noisy: bool, prior: Any, iters: int | None, 
                collision_iters: int | None = None) -> dict[str, Any]:  # fmt: skip
     """Fit the frames of ``es`` with one configuration; the Table A.1 means (mm), colliding
     pairs, wall time."""
-    from jsmplx._fit import fit, self_collision
-    from jsmplx._objective import make_problem
+    from jsmplx import fit, make_problem, self_collision
 
     kw = {} if collision_iters is None else {"collision_iters": collision_iters}
     opts = fit_options(iters, use_collision=collision, **kw)
@@ -114,7 +113,7 @@ _DETECT: dict[Any, Any] = {}
 def collision_counts(model: Any, vertices: np.ndarray) -> np.ndarray:
     """Number of intersecting triangle pairs (part-filtered BVH detection of the fit's
     collision set-up) of each mesh ``(N, V, 3)`` of ``model``'s topology."""
-    from jsmplx._fit import self_collision
+    from jsmplx import self_collision
 
     key = (model.num_vertices, int(model.faces.shape[0]))
     if key not in _DETECT:
@@ -183,8 +182,7 @@ def main(argv: list[str] | None = None) -> None:
     )
 
     if "prior" not in skip:
-        from jsmplx._objective import BodyPrior
-        from jsmplx._posegen import sample_body_poses
+        from jsmplx import BodyPrior, sample_body_poses
 
         gmm = fit_gmm(sample_body_poses(20000, seed=123), k=8)
         rows = {"VPoser (demo)": base[True]["table"]}

@@ -50,8 +50,7 @@ def procedural_model(layout: str = "smplx", dtype: Any = jnp.float32, **kw: Any)
 
 def demo_prior():  # noqa: ANN201
     """The shipped demo VPoser as a :class:`BodyPrior`."""
-    from jsmplx import vposer
-    from jsmplx._objective import BodyPrior
+    from jsmplx import BodyPrior, vposer
 
     return BodyPrior(kind="vposer", vposer=vposer.load_demo())
 
@@ -59,7 +58,7 @@ def demo_prior():  # noqa: ANN201
 def eval_set(n: int, seed: int = 0):  # noqa: ANN201
     """The fixed synthetic evaluation set of ``n`` frames
     (:func:`jsmplx._evalset.make_eval_set`)."""
-    from jsmplx._evalset import make_eval_set
+    from jsmplx import make_eval_set
 
     return make_eval_set(n, seed=seed)
 
@@ -79,7 +78,7 @@ def accuracy_mm(joints: np.ndarray, vertices: np.ndarray, es: Any) -> dict[str, 
 
 
 def _rows(es: Any, b: int, dtype: Any) -> tuple[Any, Any, np.ndarray]:
-    from jsmplx._fit import initial_orientations, prepare_frames
+    from jsmplx import initial_orientations, prepare_frames
 
     idx = np.arange(b) % len(es)
     data, _ = prepare_frames(
@@ -93,8 +92,7 @@ def bench_batches(
     model: Any, es: Any, batches: list[int], collision: bool, iters: int | None, repeat: int
 ) -> dict[int, dict[str, float]]:
     """Compile time, best call time, frames/s and accuracy of ``fit_rows`` per batch size."""
-    from jsmplx._fit import fit_rows, self_collision
-    from jsmplx._objective import default_schedule, make_problem
+    from jsmplx import default_schedule, fit_rows, make_problem, self_collision
 
     sched = default_schedule(jnp.float32)
     opts = fit_options(iters, use_collision=collision).for_schedule(sched)
@@ -129,8 +127,7 @@ _SCALING = textwrap.dedent(
     import json, sys, time, numpy as np, jax, jax.numpy as jnp
     from benchmarks._common import fit_options
     from benchmarks.fit import procedural_model, demo_prior, eval_set, _rows
-    from jsmplx._fit import fit_rows
-    from jsmplx._objective import default_schedule, make_problem
+    from jsmplx import default_schedule, fit_rows, make_problem
     assert jax.device_count() == 2, jax.devices()
     b, iters = int(sys.argv[1]), (None if sys.argv[2] == "default" else int(sys.argv[2]))
     m = procedural_model()

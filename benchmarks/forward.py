@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jsmplx
-from jsmplx._model import SMPLX_PARENTS
+from jsmplx import SMPLX_PARENTS
 
 from ._common import append_results, command_line, timeit
 

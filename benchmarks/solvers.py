@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jsmplx._solver import METHODS, minimize
+from jsmplx import METHODS, minimize
 
 from ._common import append_results, command_line, env_line
 
@@ -174,6 +174,19 @@ _MODEL_PATH: list[pathlib.Path] = [
 ]
 
 
+def _zero_variables(problem: Any, dtype: Any) -> Any:
+    """All fit variables zero (the start of the SMPLify-X stages before camera initialisation)."""
+    import jsmplx
+
+    m = problem.model
+    z = lambda n: jnp.zeros((n,), dtype)  # noqa: E731
+    return jsmplx.FitVariables(
+        transl=z(3), global_orient=z(3), body=z(problem.prior.dim), betas=z(m.num_betas),
+        expression=z(m.num_expression_coeffs), jaw_pose=z(3), leye_pose=z(3), reye_pose=z(3),
+        left_hand_pose=z(m.hand_dim), right_hand_pose=z(m.hand_dim),
+    )  # fmt: skip
+
+
 def make_smplx_problem(batch: int, seed: int = 0) -> Problem:
     """The real objective (``jsmplx._objective.objective``, stage 3 of the default schedule,
     L2 body prior, no collision) on the model file ``_MODEL_PATH[0]`` (float64).
@@ -189,10 +202,8 @@ def make_smplx_problem(batch: int, seed: int = 0) -> Problem:
     import equinox as eqx
 
     import jsmplx
-    from jsmplx import _objective as obj
-    from jsmplx._camera import project
-    from jsmplx._fit import _zeros_variables, initial_orientations
-    from jsmplx._subset import forward_joints
+    import jsmplx as obj
+    from jsmplx import forward_joints, initial_orientations, project
 
     path = _MODEL_PATH[0]
     kwargs: dict[str, Any] = {"dtype": jnp.float64, "num_pca_comps": 12}
@@ -204,7 +215,7 @@ def make_smplx_problem(batch: int, seed: int = 0) -> Problem:
     problem = obj.make_problem(model, obj.BodyPrior("l2"))
     w = obj.stage(obj.default_schedule(jnp.float64), 2)
     rng = np.random.default_rng(seed)
-    base = _zeros_variables(problem, jnp.float64)
+    base = _zero_variables(problem, jnp.float64)
     orient0 = jnp.asarray(initial_orientations(False), jnp.float64)
 
     def variables(transl, orient, body, betas):  # noqa: ANN001, ANN202

@@ -27,7 +27,7 @@ PLOTS = pathlib.Path(__file__).resolve().parent / "plots"
 
 
 def main(argv: list[str] | None = None) -> None:
-    from jsmplx._sweep import DEFAULT_FACTORS, plot_sensitivity, run_sweep
+    from jsmplx import DEFAULT_FACTORS, plot_sensitivity, run_sweep
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="4 frames, factors ±25 %, 10 iterations")

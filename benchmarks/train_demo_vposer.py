@@ -16,8 +16,7 @@ import time
 
 import numpy as np
 
-from jsmplx import vposer
-from jsmplx._posegen import sample_body_poses
+from jsmplx import sample_body_poses, vposer
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

@@ -2,23 +2,35 @@
 
 The public API is stated here once; modules whose names start with ``_`` are private.
 Sub-modules with their own public API: :mod:`jsmplx.vposer`, :mod:`jsmplx.priors`,
-:mod:`jsmplx.collision`, :mod:`jsmplx.openpose`, :mod:`jsmplx.synthetic`,
-:mod:`jsmplx.evaluate`.
+:mod:`jsmplx.collision`, :mod:`jsmplx.openpose`, :mod:`jsmplx.keypoints`,
+:mod:`jsmplx.synthetic`, :mod:`jsmplx.evaluate`. ``__all__`` lists every public name.
 """
 
 from . import collision as collision
+from . import evaluate as evaluate
+from . import keypoints as keypoints
 from . import openpose as openpose
 from . import priors as priors
+from . import synthetic as synthetic
 from . import vposer as vposer
 from ._camera import estimate_depth as estimate_depth
 from ._camera import project as project
 from ._config import FitConfig as FitConfig
 from ._config import load_config as load_config
+from ._data import Batch as Batch
+from ._data import PersonRow as PersonRow
+from ._engine import SMPLifyXEngine as SMPLifyXEngine
+from ._engine import make_engine as make_engine
+from ._evalset import EvalSet as EvalSet
+from ._evalset import NoiseOptions as NoiseOptions
+from ._evalset import corrupt_targets as corrupt_targets
+from ._evalset import make_eval_set as make_eval_set
 from ._fit import FitOptions as FitOptions
 from ._fit import FitResult as FitResult
 from ._fit import SelfCollision as SelfCollision
 from ._fit import fit as fit
 from ._fit import fit_rows as fit_rows
+from ._fit import initial_orientations as initial_orientations
 from ._fit import prepare_frames as prepare_frames
 from ._fit import self_collision as self_collision
 from ._forward import SMPLXOutput as SMPLXOutput
@@ -27,6 +39,7 @@ from ._forward import forward as forward
 from ._forward import full_pose as full_pose
 from ._forward import zero_params as zero_params
 from ._model import JOINT_NAMES as JOINT_NAMES
+from ._model import SMPLX_PARENTS as SMPLX_PARENTS
 from ._model import VERTEX_JOINT_NAMES as VERTEX_JOINT_NAMES
 from ._model import ModelFileError as ModelFileError
 from ._model import SMPLXModel as SMPLXModel
@@ -36,6 +49,7 @@ from ._objective import FitProblem as FitProblem
 from ._objective import FitVariables as FitVariables
 from ._objective import FrameData as FrameData
 from ._objective import StageWeights as StageWeights
+from ._objective import body_params as body_params
 from ._objective import camera_objective as camera_objective
 from ._objective import data_term as data_term
 from ._objective import default_schedule as default_schedule
@@ -44,6 +58,22 @@ from ._objective import make_problem as make_problem
 from ._objective import objective as objective
 from ._objective import schedule_from_config as schedule_from_config
 from ._objective import stage as stage
+from ._openpose_io import KeypointError as KeypointError
+from ._openpose_io import read_keypoints as read_keypoints
+from ._pipeline import DemoDataWriter as DemoDataWriter
+from ._pipeline import EngineFactory as EngineFactory
+from ._pipeline import EngineOptions as EngineOptions
+from ._pipeline import FitEngine as FitEngine
+from ._pipeline import PersonResult as PersonResult
+from ._pipeline import RunOptions as RunOptions
+from ._pipeline import RunSummary as RunSummary
+from ._pipeline import run_fit as run_fit
+from ._pipeline import run_render as run_render
+from ._pipeline import write_scene as write_scene
+from ._posegen import sample_body_poses as sample_body_poses
+from ._render import render_overlay as render_overlay
+from ._render import render_scene as render_scene
+from ._render import render_side_view as render_side_view
 from ._safe_pickle import UnsafePickleError as UnsafePickleError
 from ._solver import METHODS as METHODS
 from ._solver import StrongWolfe as StrongWolfe
@@ -51,5 +81,93 @@ from ._solver import StrongWolfeLBFGS as StrongWolfeLBFGS
 from ._solver import minimize as minimize
 from ._subset import forward_joints as forward_joints
 from ._subset import joints_model as joints_model
+from ._sweep import DEFAULT_FACTORS as DEFAULT_FACTORS
+from ._sweep import SweepResult as SweepResult
+from ._sweep import perturbed_schedules as perturbed_schedules
+from ._sweep import plot_sensitivity as plot_sensitivity
+from ._sweep import run_sweep as run_sweep
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "collision",
+    "evaluate",
+    "keypoints",
+    "openpose",
+    "priors",
+    "synthetic",
+    "vposer",
+    "estimate_depth",
+    "project",
+    "FitConfig",
+    "load_config",
+    "Batch",
+    "PersonRow",
+    "SMPLifyXEngine",
+    "make_engine",
+    "EvalSet",
+    "NoiseOptions",
+    "corrupt_targets",
+    "make_eval_set",
+    "FitOptions",
+    "FitResult",
+    "SelfCollision",
+    "fit",
+    "fit_rows",
+    "initial_orientations",
+    "prepare_frames",
+    "self_collision",
+    "SMPLXOutput",
+    "SMPLXParams",
+    "forward",
+    "full_pose",
+    "zero_params",
+    "JOINT_NAMES",
+    "SMPLX_PARENTS",
+    "VERTEX_JOINT_NAMES",
+    "ModelFileError",
+    "SMPLXModel",
+    "load_model",
+    "BodyPrior",
+    "FitProblem",
+    "FitVariables",
+    "FrameData",
+    "StageWeights",
+    "body_params",
+    "camera_objective",
+    "data_term",
+    "default_schedule",
+    "gmof",
+    "make_problem",
+    "objective",
+    "schedule_from_config",
+    "stage",
+    "KeypointError",
+    "read_keypoints",
+    "DemoDataWriter",
+    "EngineFactory",
+    "EngineOptions",
+    "FitEngine",
+    "PersonResult",
+    "RunOptions",
+    "RunSummary",
+    "run_fit",
+    "run_render",
+    "write_scene",
+    "sample_body_poses",
+    "render_overlay",
+    "render_scene",
+    "render_side_view",
+    "UnsafePickleError",
+    "METHODS",
+    "StrongWolfe",
+    "StrongWolfeLBFGS",
+    "minimize",
+    "forward_joints",
+    "joints_model",
+    "DEFAULT_FACTORS",
+    "SweepResult",
+    "perturbed_schedules",
+    "plot_sensitivity",
+    "run_sweep",
+]

@@ -1,8 +1,8 @@
 """The command line and the pipeline end to end, with a fake fitting engine.
 
-The fake engine (``make_fake_engine``, importable as ``test_cli:make_fake_engine`` with this
-folder on ``sys.path``) places an icosphere in front of the camera at each person's keypoint
-centroid, so robustness, resume and atomicity are tested without the real fitter. Its
+The fake engine (``make_fake_engine``, passed to :func:`jsmplx._cli.main` as a Python object,
+the way a user plugs in an engine of their own) places an icosphere in front of the camera at
+each person's keypoint centroid, so robustness, resume and atomicity are tested without the real fitter. Its
 behaviour is steered by environment variables: ``FAKE_BAD_GENDER`` (the factory fails for that
 gender, like a corrupt model file), ``FAKE_INTERRUPT_AFTER`` (Ctrl-C after N fitted persons),
 ``FAKE_FAIL_FRAME`` (fit_batch raises for a batch holding that frame).
@@ -29,7 +29,6 @@ from jsmplx._pipeline import EngineOptions, FitEngine, PersonResult
 
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
-ENGINE = "test_cli:make_fake_engine"
 FIT_LOG: list[tuple[str, int]] = []
 REFERENCE_KEYS = (
     "camera_rotation",
@@ -204,15 +203,13 @@ def _good_folder(d: pathlib.Path, n: int = 3) -> dict[str, tuple[int, int]]:
 
 
 def _fit(data: pathlib.Path, out: pathlib.Path, *extra: str) -> int:
-    return main(
+    return run_main(
         [
             "fit",
             "--data-folder",
             str(data),
             "--output-folder",
             str(out),
-            "--engine",
-            ENGINE,
             "--focal-length",
             "200",
             "--batch-size",
@@ -237,6 +234,11 @@ def _is_plain(obj: object) -> bool:
     return isinstance(obj, (str, int, float, bool, type(None)))
 
 
+def run_main(argv: list[str]) -> int:
+    """``jsmplx`` in this process with the fake engine (and fake demo frames) passed as objects."""
+    return main(argv, engine_factory=make_fake_engine, demo_writer=write_fake_frames)
+
+
 # --------------------------------------------------------------------------- tests
 
 
@@ -246,15 +248,14 @@ def test_end_to_end_subprocess(tmp_path: pathlib.Path) -> None:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), str(ROOT)])}
     cmd = [
         sys.executable,
-        "-m",
-        "jsmplx",
+        "-c",
+        "import sys; from jsmplx._cli import main; from test_cli import make_fake_engine; "
+        "sys.exit(main(sys.argv[1:], engine_factory=make_fake_engine))",
         "fit",
         "--data_folder",
         str(data),
         "--output_folder",
         str(out),
-        "--engine",
-        ENGINE,
         "--focal_length",
         "200",
         "--batch_size",
@@ -315,7 +316,12 @@ def _bad_corpus(d: pathlib.Path) -> dict[str, str]:
     bad[str(frame("wronglen", {"people": [p]}))] = (
         "people[0].hand_left_keypoints_2d has 60 values, expected 63"
     )
-    bad[str(frame("nan", good.replace("0.9", "NaN", 1)))] = "NaN"
+    # Detector output as it occurs is repaired, not rejected (test_bad_input_corpus checks the
+    # warnings and counts): a NaN coordinate, tiny negative face confidences as OpenPose writes.
+    frame("nan", good.replace("0.9", "NaN", 1))
+    neg = _person(rng, 64, 48)
+    neg["face_keypoints_2d"][2::3] = [-1.7e-4] * 3 + [0.5] * 67  # type: ignore[index]
+    frame("negconf", {"version": 1.2, "people": [neg]})
     bad[str(frame("nobody", {"version": 1.3, "people": []}))] = "no people"
     zero = _person(rng, 64, 48, hands=False, face_keypoints_2d=[])
     zero["pose_keypoints_2d"] = [0.0] * 75
@@ -346,8 +352,14 @@ def test_bad_input_corpus(
     for file, text in bad.items():
         assert any(file in m and text in m for m in messages), (file, messages)
         assert any(file in line and text in line for line in lines), (file, err)
-    assert summary["frames"]["fitted"] == 3
-    assert _persons_done(out) == {("good0", 0), ("good1", 0), ("good1", 1), ("good2", 0)}
+    assert summary["frames"]["fitted"] == 5
+    assert _persons_done(out) == {
+        ("good0", 0), ("good1", 0), ("good1", 1), ("good2", 0), ("nan", 0), ("negconf", 0)
+    }  # fmt: skip
+    assert summary["keypoint_repairs"] == {"nonfinite": 1, "negative_confidence": 3}
+    warned = [w for w in summary["warnings"] if "negconf_keypoints.json" in w or "nan_" in w]
+    assert len(warned) == 2 and all("\n" not in w for w in warned)
+    assert any("people[0].face_keypoints_2d: 3 negative confidences set to 0" in w for w in warned)
     assert ("male", 0) not in _persons_done(out)
     assert list(_write.tmp_files(out)) == []
     # The keypoints-without-image frame is fitted when --image-size is given (grey overlay).
@@ -363,15 +375,13 @@ def test_engine_error_fails_only_its_batch(
     _good_folder(data, 3)
     monkeypatch.setenv("FAKE_FAIL_FRAME", "good2")
     assert (
-        main(
+        run_main(
             [
                 "fit",
                 "--data-folder",
                 str(data),
                 "--output-folder",
                 str(out),
-                "--engine",
-                ENGINE,
                 "--batch-size",
                 "1",
                 "--no-progress",
@@ -398,24 +408,19 @@ def test_nothing_fitted_exits_nonzero(
     summary = json.loads((out / "summary.json").read_text())
     assert summary["failures"][0]["kind"] == "missing_folder"
     assert summary["exit_code"] == 1
-    # An engine that cannot be imported: every frame fails, named, exit code 1.
+    # An engine factory that cannot build any engine: every frame fails, named, exit code 1.
     _good_folder(tmp_path / "d2", 1)
-    assert (
-        main(
-            [
-                "fit",
-                "--data-folder",
-                str(tmp_path / "d2"),
-                "--output-folder",
-                str(out),
-                "--engine",
-                "no_such_module:make",
-                "--no-progress",
-            ]
-        )
-        == 1
-    )
-    assert "no_such_module" in capsys.readouterr().err
+
+    def broken(options: EngineOptions) -> FitEngine:
+        raise RuntimeError("engine weights/broken.bin: cannot be read")
+
+    argv = ["fit", "--data-folder", str(tmp_path / "d2"), "--output-folder", str(out),
+            "--no-progress"]  # fmt: skip
+    assert main(argv, engine_factory=broken) == 1
+    assert "engine weights/broken.bin: cannot be read" in capsys.readouterr().err
+    # The engine is a Python object now: a module:callable string is no option any more.
+    with pytest.raises(SystemExit):
+        main([*argv, "--engine", "test_cli:make_fake_engine"])
 
 
 def test_resume_skips_finished_persons(tmp_path: pathlib.Path) -> None:
@@ -444,15 +449,13 @@ def test_interrupt_keeps_completed_and_resumes(
     data, out = tmp_path / "data", tmp_path / "out"
     _good_folder(data, 3)
     monkeypatch.setenv("FAKE_INTERRUPT_AFTER", "2")
-    code = main(
+    code = run_main(
         [
             "fit",
             "--data-folder",
             str(data),
             "--output-folder",
             str(out),
-            "--engine",
-            ENGINE,
             "--batch-size",
             "1",
             "--no-progress",
@@ -532,7 +535,7 @@ def test_reference_config_and_underscore_flags(
     _good_folder(data, 1)
     cfg = tmp_path / "fit_smplx.yaml"
     cfg.write_text(REFERENCE_YAML + "some_new_key: 3\n")
-    code = main(
+    code = run_main(
         [
             "fit",
             "--config",
@@ -541,8 +544,6 @@ def test_reference_config_and_underscore_flags(
             str(data),
             "--output_folder",
             str(out),
-            "--engine",
-            ENGINE,
             "--use_face_contour",
             "True",
             "--no-collision",
@@ -585,17 +586,13 @@ def test_render_and_demo_commands(tmp_path: pathlib.Path) -> None:
     assert again.shape[:2][::-1] == sizes["good1"]
     np.testing.assert_array_equal(again, first)  # re-rendered from the opengl mesh file
     demo = tmp_path / "demo"
-    code = main(
+    code = run_main(
         [
             "demo",
             "--frames",
             "2",
             "--output-folder",
             str(demo),
-            "--engine",
-            ENGINE,
-            "--synthetic",
-            "test_cli:write_fake_frames",
             "--focal-length",
             "200",
             "--no-progress",

@@ -7,10 +7,12 @@ eq. (1)–(4) on those pairs.
 """
 
 from ._brute import find_collisions_brute_force as find_collisions_brute_force
+from ._bvh import _detect as find_collisions_with_level_counts
 from ._bvh import find_collisions as find_collisions
 from ._bvh import level_capacities as level_capacities
 from ._bvh import morton_codes as morton_codes
 from ._bvh import morton_order as morton_order
+from ._demo_body import demo_body as demo_body
 from ._parts import SMPLX_IGNORED_PART_PAIRS as SMPLX_IGNORED_PART_PAIRS
 from ._parts import SMPLX_PARENTS as SMPLX_PARENTS
 from ._parts import face_parts_from_weights as face_parts_from_weights
@@ -24,6 +26,8 @@ from ._tritri import triangles_intersect as triangles_intersect
 __all__ = [
     "find_collisions",
     "find_collisions_brute_force",
+    "find_collisions_with_level_counts",
+    "demo_body",
     "penetration_penalty",
     "cone_field",
     "triangles_intersect",
