@@ -3,9 +3,9 @@
 The fake engine (``make_fake_engine``, passed to :func:`jsmplx._cli.main` as a Python object,
 the way a user plugs in an engine of their own) places an icosphere in front of the camera at
 each person's keypoint centroid, so robustness, resume and atomicity are tested without the real
-fitter. Its behaviour is steered by environment variables: ``FAKE_BAD_GENDER`` (the factory fails for that
-gender, like a corrupt model file), ``FAKE_INTERRUPT_AFTER`` (Ctrl-C after N fitted persons),
-``FAKE_FAIL_FRAME`` (fit_batch raises for a batch holding that frame).
+fitter. Its behaviour is steered by environment variables: ``FAKE_BAD_GENDER`` (the factory
+fails for that gender, like a corrupt model file), ``FAKE_INTERRUPT_AFTER`` (Ctrl-C after N
+fitted persons), ``FAKE_FAIL_FRAME`` (fit_batch raises for a batch holding that frame).
 """
 
 from __future__ import annotations
