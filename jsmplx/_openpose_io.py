@@ -284,13 +284,6 @@ def _openpose_person(
 
     sizes: tuple[int, ...] = (25, 18)
     if fmt is not None:
-        if fmt not in _BODY_LAYOUTS.values():
-            raise KeypointError(
-                f"{path}: OpenPose file but --keypoint-format {fmt} (expected openpose25 or "
-                "openpose18)",
-                path=path,
-                kind="format",
-            )
         sizes = (25,) if fmt == "openpose25" else (18,)
     parts: dict[str, np.ndarray] = {}
     missing: list[str] = []
@@ -400,6 +393,13 @@ def _instances(data: object, path: str) -> tuple[list[object], str]:
     [...]}]}`` (one frame).
     """
     if isinstance(data, list):
+        if not all(isinstance(p, dict) for p in data):
+            raise KeypointError(
+                f"{path}: top level is a list, but not of keypoint instances (objects with "
+                "'keypoints'); expected an object with a 'people' list or MMPose instances",
+                path=path,
+                kind="format",
+            )
         return data, "generic"
     if not isinstance(data, dict):
         raise KeypointError(
@@ -452,6 +452,13 @@ def parse_keypoints(
     returned in :attr:`FrameKeypoints.errors`.
     """
     people_raw, kind = _instances(data, path)
+    if kind == "openpose" and keypoint_format not in (None, *_BODY_LAYOUTS.values()):
+        raise KeypointError(
+            f"{path}: an OpenPose file, but the keypoint format is {keypoint_format} (expected "
+            "openpose25 or openpose18)",
+            path=path,
+            kind="format",
+        )
     people: list[PersonKeypoints] = []
     errors: list[KeypointError] = []
     warnings: list[str] = []

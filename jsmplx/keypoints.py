@@ -23,8 +23,8 @@ midpoint of two keypoints. Facts used, with sources:
   eye, left/right ear, shoulders, elbows, wrists, hips, knees, ankles, each pair left first.
   COCO hips are annotated on the body's surface, lower and more lateral than the SMPL-X hip
   joints: like OpenPose's hips they get **zero data weight** (they only enter the camera
-  initialisation of SMPLify-X, through the torso edge lengths) and their midpoint stands for
-  the pelvis with weight :data:`MIDHIP_WEIGHT`.
+  initialisation of SMPLify-X, through the torso edge lengths), and their midpoint, unlike
+  OpenPose's MidHip, does not stand for the SMPL-X pelvis (weight :data:`MIDHIP_WEIGHT`).
 * **COCO-WholeBody-133** (Jin et al., ECCV 2020; MMPose
   ``configs/_base_/datasets/coco_wholebody.py``; written by RTMPose / DWPose / ViTPose
   whole-body models): 0–16 COCO-17; 17–22 left big toe, left small toe, left heel, right big
@@ -57,9 +57,13 @@ __all__ = [
     "detector_points",
 ]
 
-MIDHIP_WEIGHT = 1.0
-"""Weight of the MidHip (pelvis) point derived from two COCO hips, relative to OpenPose's own
-MidHip (weight 1 in SMPLify-X). Measured in ``benchmarks/formats.py`` (RESULTS.md)."""
+MIDHIP_WEIGHT = {"openpose": 1.0, "coco": 0.0}
+"""Weight of the MidHip (pelvis) point derived as the midpoint of two hips, relative to
+OpenPose's own MidHip (weight 1 in SMPLify-X): 1 for OpenPose's COCO-18 model (its hips are
+the ones BODY_25's MidHip is built from), 0 for COCO detectors, whose surface hips are lower
+and wider than the SMPL-X hip joints (with weight 1 the midpoint pulled the pelvis down:
+body PA-MPJPE +20 % on coco17 and +11 % on coco_wholebody133 in ``benchmarks/formats.py``,
+RESULTS.md). With weight 0 the point is still written (it is drawn on overlays) but not fitted."""
 
 OPENPOSE137_SLOTS = {"body": slice(0, 25), "left_hand": slice(25, 46),
                      "right_hand": slice(46, 67), "face": slice(67, 137)}  # fmt: skip
@@ -138,7 +142,7 @@ def _openpose18() -> KeypointFormat:
     rh, lh = _OPENPOSE18.index("right_hip"), _OPENPOSE18.index("left_hip")
     return KeypointFormat(
         "openpose18", _OPENPOSE18, tuple(slots), (1.0,) * 18,
-        derived=((_BODY25["mid_hip"], rh, lh, MIDHIP_WEIGHT),),
+        derived=((_BODY25["mid_hip"], rh, lh, MIDHIP_WEIGHT["openpose"]),),
         description="OpenPose COCO-18 body (the older OpenPose COCO model): no MidHip, no feet",
     )  # fmt: skip
 
@@ -147,7 +151,7 @@ def _coco17() -> KeypointFormat:
     slots, weights = _coco_body()
     return KeypointFormat(
         "coco17", _COCO17, tuple(slots), tuple(weights),
-        derived=((_BODY25["neck"], 5, 6, 1.0), (_BODY25["mid_hip"], 11, 12, MIDHIP_WEIGHT)),
+        derived=((_BODY25["neck"], 5, 6, 1.0), (_BODY25["mid_hip"], 11, 12, MIDHIP_WEIGHT["coco"])),
         surface_hips=(11, 12),
         description="COCO-17 body keypoints (MMPose 'coco'): no neck, mid-hip, feet, hands, face",
     )  # fmt: skip
@@ -169,7 +173,7 @@ def _coco_wholebody133() -> KeypointFormat:
     weights = [1.0] * len(slots)
     return KeypointFormat(
         "coco_wholebody133", tuple(names), tuple(slots), tuple(weights),
-        derived=((_BODY25["neck"], 5, 6, 1.0), (_BODY25["mid_hip"], 11, 12, MIDHIP_WEIGHT)),
+        derived=((_BODY25["neck"], 5, 6, 1.0), (_BODY25["mid_hip"], 11, 12, MIDHIP_WEIGHT["coco"])),
         surface_hips=(11, 12),
         description="COCO-WholeBody 133 (RTMPose, DWPose, ViTPose whole-body): body 17, feet "
         "6, face 68, hands 2 x 21",

@@ -101,9 +101,7 @@ def test_missing_hands_and_face_are_zeros() -> None:
             "length",
             "people[0].hand_left_keypoints_2d has 60 values, expected 63",
         ),
-        (_person(pose_keypoints_2d=_flat(18)), "length", "has 54 values, expected 75"),
-        (_person(pose_keypoints_2d=[float("nan")] + _flat(25)[1:]), "nonfinite", "NaN"),
-        (_person(face_keypoints_2d=_flat(69) + [float("inf"), 1.0, 1.0]), "nonfinite", "infinite"),
+        (_person(pose_keypoints_2d=_flat(17)), "length", "has 51 values, expected 75 or 54"),
         (_person(pose_keypoints_2d=["a"] + _flat(25)[1:]), "format", "non-numeric"),
         ({"hand_left_keypoints_2d": _flat(21)}, "missing", "pose_keypoints_2d is missing"),
         (
@@ -116,7 +114,6 @@ def test_missing_hands_and_face_are_zeros() -> None:
             "confidence",
             "all keypoint confidences zero",
         ),
-        (_person(pose_keypoints_2d=_flat(24) + [1.0, 1.0, -0.5]), "confidence", "negative"),
         ("not a person", "format", "people[0] is a str"),
     ],
 )
@@ -127,6 +124,86 @@ def test_person_errors_are_one_line_and_named(person: object, kind: str, text: s
     assert isinstance(err, KeypointError) and err.kind == kind and err.person == 0
     msg = str(err)
     assert "\n" not in msg and msg.startswith("d/keypoints/f_keypoints.json: ") and text in msg
+
+
+def test_detector_output_as_it_occurs_is_repaired_not_rejected() -> None:
+    # OpenPose writes tiny negative confidences for low-score face points; NaN / inf / null
+    # values appear in converted files. Such points become "not detected"; the person is kept.
+    face = _flat(70, 3000.0)
+    face[2::3] = [-2.6e-5, -1.7e-4] + [0.8] * 68
+    body = _flat(25)
+    body[3] = float("nan")  # x of keypoint 1
+    lhand = _flat(21, 1000.0)
+    lhand[4:6] = [float("inf"), 0.5]
+    rhand = _flat(21, 2000.0)
+    rhand[0] = None  # type: ignore[call-overload]
+    fk = parse_keypoints(
+        {"people": [_person(face_keypoints_2d=face, pose_keypoints_2d=body,
+                            hand_left_keypoints_2d=lhand, hand_right_keypoints_2d=rhand)]},
+        "d/f_keypoints.json",
+    )  # fmt: skip
+    assert not fk.errors and len(fk.people) == 1
+    p = fk.people[0]
+    assert fk.repairs == {"negative_confidence": 2, "nonfinite": 3}
+    assert (p.face[:2, 2] == 0).all() and (p.face[2:, 2] == np.float32(0.8)).all()
+    np.testing.assert_array_equal(p.body[1], [0, 0, 0])
+    np.testing.assert_array_equal(p.lhand[1], [0, 0, 0])
+    np.testing.assert_array_equal(p.rhand[0], [0, 0, 0])
+    np.testing.assert_array_equal(p.body[2], np.float32([3.0, 103.0, 0.9]))  # neighbours intact
+    assert len(fk.warnings) == 4
+    assert all(w.startswith("d/f_keypoints.json: people[0].") for w in fk.warnings)
+    assert any("face_keypoints_2d: 2 negative confidences set to 0" in w for w in fk.warnings)
+    assert np.isfinite(smplifyx_targets(p)).all()
+
+
+def _versioned(version: float, **extra: object) -> dict[str, object]:
+    """One person as OpenPose ``version`` writes it: before 1.1 the arrays have no ``_2d``."""
+    p = _person(**extra)
+    if version < 1.1:
+        p = {k.replace("_2d", ""): v for k, v in p.items()}
+    return {"version": version, "people": [p]}
+
+
+@pytest.mark.parametrize("version", [1.0, 1.1, 1.2, 1.3, 1.5, 1.7])
+def test_every_openpose_json_version(version: float) -> None:
+    extra: dict[str, object] = {}
+    if version >= 1.3:  # person_id, 3-D and part-candidate arrays (ignored)
+        extra = {"person_id": [7], "pose_keypoints_3d": [], "face_keypoints_3d": []}
+    data = _versioned(version, **extra)
+    if version >= 1.3:
+        data["part_candidates"] = [{"0": [1.0, 2.0, 0.5]}]
+    fk = parse_keypoints(data)
+    assert not fk.errors and fk.keypoint_format == "openpose25"
+    ref = parse_keypoints({"people": [_person()]}).people[0]
+    p = fk.people[0]
+    for part in ("body", "lhand", "rhand", "face"):
+        np.testing.assert_array_equal(getattr(p, part), getattr(ref, part))
+    assert p.person_id == (7 if version >= 1.3 else None)
+    untracked = parse_keypoints({"people": [_person(person_id=[-1])]}).people[0]
+    assert untracked.person_id is None
+
+
+def test_openpose_coco18_body_becomes_body25() -> None:
+    # The older OpenPose COCO model: Nose, Neck, RShoulder, RElbow, RWrist, LShoulder, LElbow,
+    # LWrist, RHip, RKnee, RAnkle, LHip, LKnee, LAnkle, REye, LEye, REar, LEar (OpenPose docs).
+    coco = _flat(18, 10.0)
+    coco[8 * 3 + 2] = 0.6  # RHip
+    coco[11 * 3 + 2] = 0.7  # LHip
+    fk = parse_keypoints({"people": [_person(pose_keypoints_2d=coco)]})
+    assert not fk.errors and fk.keypoint_format == "openpose18"
+    b = fk.people[0].body
+    c = np.asarray(coco, np.float32).reshape(18, 3)
+    np.testing.assert_array_equal(b[:8], c[:8])  # nose .. left wrist: same order
+    np.testing.assert_array_equal(b[9:12], c[8:11])  # right hip, knee, ankle
+    np.testing.assert_array_equal(b[12:15], c[11:14])  # left hip, knee, ankle
+    np.testing.assert_array_equal(b[15:19], c[14:18])  # eyes, ears
+    np.testing.assert_allclose(b[8, :2], (c[8, :2] + c[11, :2]) / 2)  # MidHip: hips' midpoint
+    assert b[8, 2] == pytest.approx(0.6)  # the lower hip confidence
+    np.testing.assert_array_equal(b[19:], 0.0)  # no feet in COCO-18
+    with pytest.raises(KeypointError, match="expected openpose25 or openpose18"):
+        parse_keypoints({"people": [_person()]}, "x.json", keypoint_format="coco17")
+    forced = parse_keypoints({"people": [_person()]}, "x.json", keypoint_format="openpose18")
+    assert "has 75 values, expected 54" in str(forced.errors[0])
 
 
 def test_file_level_errors(tmp_path: pathlib.Path) -> None:

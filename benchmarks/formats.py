@@ -1,0 +1,136 @@
+"""Body accuracy per keypoint format: does each detector layout recover the body as OpenPose does?
+
+The same synthetic frames (:func:`jsmplx.make_eval_set`: procedural body of official size,
+several focal lengths) are observed by a detector of each format of :mod:`jsmplx.keypoints`:
+its keypoints are placed on the true body where that detector puts them
+(:func:`jsmplx.keypoints.detector_points`; COCO hips on the hip surface,
+:func:`jsmplx.keypoints.lateral_hip_vertices`), projected exactly (confidence 1, 0 outside
+the image), converted to the SMPLify-X targets by the format's mapping
+(:func:`jsmplx.keypoints.to_targets`) and fitted by one compiled :func:`jsmplx.fit` program.
+The baseline in the same run is the OpenPose path: the exact OpenPose targets of the set.
+Reported: body PA-MPJPE (the 22 body joints, similarity-aligned, mm), mean and median over the
+frames, the ratio of the mean to the OpenPose path's and the median per-frame difference. Also
+an ablation of the weight of the mid-hip point derived from two hips
+(:data:`jsmplx.keypoints.MIDHIP_WEIGHT`).
+
+    python -m benchmarks.formats [--quick] [--frames N] [--iters N] [--no-write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import jax.numpy as jnp
+import numpy as np
+
+import jsmplx
+from jsmplx import evaluate, keypoints, synthetic, vposer
+
+from ._common import append_results, budget_text, command_line, fit_options
+
+FORMATS = ("openpose25", "openpose18", "coco17", "coco_wholebody133")
+
+
+def detections(
+    es: jsmplx.EvalSet, fmt: keypoints.KeypointFormat, hip_ids: tuple[int, int]
+) -> np.ndarray:
+    """Exact 2D keypoints ``(N, K, 3)`` of ``fmt`` on the frames of ``es`` (confidence 1 inside
+    the image, 0 outside or where the format's point has no SMPL-X counterpart)."""
+    p3 = keypoints.detector_points(fmt, es.joints, es.vertices, hip_ids)
+    f = es.focal_lengths[:, None, None]
+    c = es.image_sizes[:, None, :] / 2.0
+    uv = f * p3[..., :2] / p3[..., 2:3] + c
+    size = es.image_sizes[:, None, :]
+    inside = np.isfinite(uv).all(-1) & (uv >= 0).all(-1) & (uv <= size).all(-1)
+    return np.where(inside[..., None], np.concatenate([uv, np.ones_like(uv[..., :1])], -1), 0.0)
+
+
+def body_error_mm(res: dict, es: jsmplx.EvalSet) -> np.ndarray:
+    """Per-frame body PA-MPJPE (22 body joints, similarity-aligned) in mm."""
+    nb = 22
+    return np.asarray(evaluate.pa_mpjpe(res["joints"][:, :nb], es.joints[:, :nb])) * 1000.0
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="4 frames, 10 iterations per stage")
+    ap.add_argument("--frames", type=int, default=None)
+    ap.add_argument("--iters", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-write", action="store_true", help="do not append to RESULTS.md")
+    args = ap.parse_args(argv)
+    n = args.frames or (4 if args.quick else 12)
+    iters = args.iters or (10 if args.quick else 30)
+    t_start = time.perf_counter()
+
+    model = jsmplx.load_model(synthetic.model_path(), dtype=jnp.float32)
+    prior = jsmplx.BodyPrior(kind="vposer", vposer=vposer.load_demo())
+    es = jsmplx.make_eval_set(n, seed=args.seed)
+    v_rest = np.asarray(model.v_template)
+    hip_ids = keypoints.lateral_hip_vertices(v_rest, np.asarray(model.j_regressor) @ v_rest)
+    opts = fit_options(iters, use_collision=False)
+    problem = jsmplx.make_problem(model, prior)
+
+    def run(targets: np.ndarray) -> np.ndarray:
+        res = jsmplx.fit(model, targets, es.image_sizes, prior=prior,
+                         focal_lengths=es.focal_lengths, options=opts, batch_size=n,
+                         problem=problem)  # fmt: skip
+        return body_error_mm(res, es)
+
+    rows: list[tuple[str, str, np.ndarray]] = []
+    t0 = time.perf_counter()
+    base_err = run(es.targets_exact)
+    rows.append(("OpenPose path (baseline)", "BODY_25 + hands + face, exact", base_err))
+    print(f"baseline: {rows[-1][2].mean():.1f} mm ({time.perf_counter() - t0:.0f} s)", flush=True)
+    for name in FORMATS:
+        fmt = keypoints.get_format(name)
+        det = detections(es, fmt, hip_ids)
+        rows.append((name, fmt.description, run(keypoints.to_targets(det, fmt))))
+        print(f"{name}: {rows[-1][2].mean():.1f} mm", flush=True)
+    for name in ("openpose18", "coco17", "coco_wholebody133"):
+        fmt = keypoints.get_format(name)
+        (w_mid,) = [w for s, _, _, w in fmt.derived if s == 8]
+        other = 0.0 if w_mid > 0 else 1.0
+        ablated = dataclasses.replace(
+            fmt,
+            name=f"{name}, mid-hip weight {other:g} (registry: {w_mid:g})",
+            derived=tuple((s, i, j, other if s == 8 else w) for s, i, j, w in fmt.derived),
+        )
+        det = detections(es, fmt, hip_ids)
+        rows.append((ablated.name, "ablation", run(keypoints.to_targets(det, ablated))))
+        print(f"{ablated.name}: {rows[-1][2].mean():.1f} mm", flush=True)
+
+    base = rows[0][2].mean()
+    lines = ["| format | keypoints used | body PA-MPJPE mean (mm) | median (mm) | mean / OpenPose "
+             "path | median of per-frame difference (mm) |",
+             "|---|---|---:|---:|---:|---:|"]  # fmt: skip
+    for name, what, err in rows:
+        lines.append(f"| {name} | {what} | {err.mean():.1f} | {np.median(err):.1f} | "
+                     f"{err.mean() / base:.3f} | {np.median(err - rows[0][2]):+.1f} |")  # fmt: skip
+    wall = time.perf_counter() - t_start
+    import os
+
+    load = os.getloadavg()
+    budget = budget_text(opts.for_schedule(jsmplx.default_schedule()))
+    body = (
+        f"{n} synthetic frames of the fixed evaluation set (seed {args.seed}, focal lengths "
+        f"{sorted(set(es.focal_lengths.tolist()))} px, 640×640), procedural body (official "
+        f"size), float32, demo VPoser, no collision term, {budget}. "
+        "Each format's detector places its keypoints on the true body (COCO hips on the hip "
+        f"surface, vertices {hip_ids}), projected exactly; weight of the mid-hip derived from "
+        f"two hips: {keypoints.MIDHIP_WEIGHT}. Per-frame errors vary a lot (depth "
+        "ambiguities of single views), so the table also gives the median and the paired "
+        "per-frame difference to the OpenPose path.\n\n" + "\n".join(lines) + "\n\n"
+        f"Wall time {wall:.0f} s; load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} "
+        "(shared machine: times are upper bounds).\n"
+    )  # fmt: skip
+    print(body)
+    if not args.no_write:
+        append_results("Keypoint formats: body accuracy per format", body, command_line("formats"))
+    return {name: float(err.mean()) for name, _, err in rows}
+
+
+if __name__ == "__main__":
+    main()

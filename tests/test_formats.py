@@ -1,0 +1,187 @@
+"""Keypoint formats: the registry's tables against the published layouts, the conversion to the
+SMPLify-X targets, and the MMPose / plain files read through the data folder."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from jsmplx import JOINT_NAMES, VERTEX_JOINT_NAMES, keypoints, openpose
+from jsmplx._data import scan_data_folder
+from jsmplx._openpose_io import KeypointError, parse_keypoints
+
+# SMPL-X output names (REFERENCE §2) in the spelling of the layouts' names
+_SMPLX_NAMES = list(JOINT_NAMES) + list(VERTEX_JOINT_NAMES)
+_ALIASES = {"rear": "right_ear", "lear": "left_ear", "reye": "right_eye", "leye": "left_eye",
+            "nose": "nose", "LBigToe": "left_big_toe", "LSmallToe": "left_small_toe",
+            "LHeel": "left_heel", "RBigToe": "right_big_toe", "RSmallToe": "right_small_toe",
+            "RHeel": "right_heel"}  # fmt: skip
+
+
+def _smplx_name(slot: int) -> str:
+    """The SMPL-X output joint the OpenPose-137 ``slot`` is fitted to, in layout spelling."""
+    jm = openpose.model_joint_map("smplx")
+    if slot >= 67:
+        return f"face_{slot - 67}"
+    name = _SMPLX_NAMES[jm[slot]]
+    return _ALIASES.get(name, name)
+
+
+def test_body_points_map_to_the_smplx_points_of_the_same_name() -> None:
+    # Oracle: the names of the published layouts (MMPose / OpenPose docs) against the SMPL-X
+    # joint names; only the hips (surface points, not joints) and the derived points differ.
+    for name in ("coco17", "coco_wholebody133", "openpose18"):
+        f = keypoints.get_format(name)
+        for k, kname in enumerate(f.names[:23]):
+            if "hip" in kname or kname == "neck" or f.slots[k] < 0:
+                continue
+            assert _smplx_name(f.slots[k]) == kname, (name, k, kname)
+
+
+def test_wholebody_layout_facts() -> None:
+    f = keypoints.get_format("coco_wholebody133")
+    assert f.num_keypoints == 133
+    names = f.names
+    # MMPose coco_wholebody: 17 body, 6 feet, 68 face (face-0 at 23), hands at 91 and 112
+    assert names[17:23] == ("left_big_toe", "left_small_toe", "left_heel", "right_big_toe",
+                            "right_small_toe", "right_heel")  # fmt: skip
+    assert names[23] == "face_0" and names[90] == "face_67"
+    assert names[91] == "left_hand_root" and names[112] == "right_hand_root"
+    assert names[95] == "left_hand_thumb4" and names[132] == "right_hand_pinky4"
+    jm = openpose.model_joint_map("smplx", use_face_contour=True)
+    smplx = list(JOINT_NAMES) + list(VERTEX_JOINT_NAMES)
+    # hand root -> SMPL-X wrist, thumb tip and pinky tip -> the tip vertices
+    assert smplx[jm[f.slots[91]]] == "left_wrist" and smplx[jm[f.slots[95]]] == "lthumb"
+    assert smplx[jm[f.slots[132]]] == "rpinky"
+    # 68 face points: 0-16 contour (only with use_face_contour), 17-67 the 51 landmarks
+    t = keypoints.to_targets(np.arange(133 * 3.0).reshape(133, 3) + 1, f, use_face_contour=True)
+    pts = np.arange(133 * 3.0).reshape(133, 3) + 1
+    np.testing.assert_array_equal(t[67:118], pts[23 + 17 : 23 + 68])
+    np.testing.assert_array_equal(t[118:135], pts[23 : 23 + 17])
+
+
+def test_midpoints_and_weights() -> None:
+    f = keypoints.get_format("coco17")
+    pts = np.zeros((17, 3))
+    pts[5] = [10.0, 20.0, 0.9]  # left shoulder
+    pts[6] = [30.0, 40.0, 0.5]  # right shoulder
+    pts[11] = [12.0, 80.0, 0.8]  # left hip
+    o = keypoints.to_openpose137(pts, f)
+    np.testing.assert_allclose(o[1], [20.0, 30.0, 0.5])  # neck: midpoint, lower confidence
+    np.testing.assert_array_equal(o[8], 0.0)  # one hip missing: no mid-hip
+    np.testing.assert_allclose(o[5], pts[5])
+    np.testing.assert_allclose(o[2], pts[6])
+    pts[12] = [20.0, 84.0, 0.6]
+    o = keypoints.to_openpose137(pts, f)
+    np.testing.assert_allclose(o[8, :2], [16.0, 82.0])
+    assert o[8, 2] == pytest.approx(0.6 * keypoints.MIDHIP_WEIGHT["coco"])
+    assert o[12, 2] == pytest.approx(0.8) and o[9, 2] == pytest.approx(0.6)  # hips kept...
+    assert set(openpose.zero_weight_targets()) >= {9, 12}  # ...with no data weight
+
+
+def test_ground_truth_through_each_format_gives_the_openpose_targets() -> None:
+    # Placing each format's points on a body and mapping them back must give the OpenPose
+    # targets of the same body on every row the format has (hips at the joints here).
+    rng = np.random.default_rng(0)
+    joints = rng.normal(size=(2, 144, 3)) + [0.0, 0.0, 5.0]
+    op = openpose.model_joint_map("smplx", use_face_contour=True)
+    exact = np.concatenate([joints[:, op, :2], np.ones((2, 135, 1))], -1)
+    for name in keypoints.FORMATS:
+        f = keypoints.get_format(name)
+        p = keypoints.detector_points(f, joints)
+        det = np.concatenate([p[..., :2], np.ones_like(p[..., :1])], -1)
+        t = keypoints.to_targets(det, f, use_face_contour=True)
+        filled = [s for s in f.slots if s >= 0]
+        rows = np.flatnonzero(openpose.keypoints_to_targets(
+            *(np.isin(np.arange(137), filled)[a:b, None] * np.ones(3)
+              for a, b in ((0, 25), (25, 46), (46, 67), (67, 137))), use_face_contour=True
+        )[:, 0] > 0)  # fmt: skip
+        assert rows.size >= {"openpose25": 25, "openpose18": 18, "coco17": 17}.get(name, 133)
+        np.testing.assert_allclose(t[:, rows], exact[:, rows], err_msg=name)
+
+
+def test_surface_hips_are_lateral_and_below_the_hip_joints() -> None:
+    import jsmplx
+    from jsmplx import synthetic
+
+    model = jsmplx.load_model(synthetic.model_path())
+    v = np.asarray(model.v_template)
+    rest = np.asarray(model.j_regressor) @ v  # the joints of the rest pose
+    lid, rid = keypoints.lateral_hip_vertices(v, rest)
+    lat = (rest[1] - rest[2]) / np.linalg.norm(rest[1] - rest[2])
+    up = rest[3] - rest[0]
+    for vid, hip, sign in ((lid, rest[1], 1.0), (rid, rest[2], -1.0)):
+        d = v[vid] - hip
+        assert 0.02 < sign * d @ lat < 0.14  # outside the hip joint, not the hand
+        assert d @ up < 0  # below it
+
+
+def _write(path: pathlib.Path, obj: object) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj))
+
+
+def _wholebody(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
+    xy = rng.uniform([0.2 * w, 0.1 * h], [0.8 * w, 0.9 * h], size=(133, 2))
+    return np.concatenate([xy, rng.uniform(0.3, 1.4, size=(133, 1))], 1)
+
+
+def test_mmpose_and_plain_files_in_a_data_folder(tmp_path: pathlib.Path) -> None:
+    from PIL import Image
+
+    rng = np.random.default_rng(3)
+    d = tmp_path / "data"
+    (d / "images").mkdir(parents=True)
+    for stem in ("mm", "plain", "coco", "bad"):
+        Image.fromarray(np.zeros((60, 80, 3), np.uint8)).save(d / "images" / f"{stem}.png")
+    a, b = _wholebody(rng, 80, 60), _wholebody(rng, 80, 60)
+    # MMPose inferencer, pred_out_dir: a list of instances with [x, y] and separate scores
+    _write(d / "keypoints" / "mm.json", [
+        {"keypoints": a[:, :2].tolist(), "keypoint_scores": a[:, 2].tolist(),
+         "bbox": [[1.0, 2.0, 70.0, 55.0]], "bbox_score": 0.9},
+        {"keypoints": b[:, :2].tolist(), "keypoint_scores": b[:, 2].tolist(),
+         "bbox": [[0.0, 0.0, 10.0, 10.0]], "bbox_score": 0.3},
+    ])  # fmt: skip
+    # plain layout, [x, y, score] triplets, with a NaN point; and a COCO-17 inferencer result
+    c = a.copy()
+    c[40] = np.nan
+    _write(d / "keypoints" / "plain_keypoints.json",
+           {"people": [{"keypoints": np.nan_to_num(c, nan=-1.0).tolist(), "person_id": 4}]})
+    text = (d / "keypoints" / "plain_keypoints.json").read_text().replace("-1.0", "NaN", 3)
+    (d / "keypoints" / "plain_keypoints.json").write_text(text)
+    coco = a[:17]
+    _write(d / "keypoints" / "coco.json", {"predictions": [[
+        {"keypoints": coco[:, :2].tolist(), "keypoint_scores": coco[:, 2].tolist()}]]})
+    _write(d / "keypoints" / "bad.json", [{"keypoints": a[:20].tolist()}])
+    scan = scan_data_folder(d)
+    assert scan.formats == {"coco17": 1, "coco_wholebody133": 2}
+    rows = {(r.frame, r.person): r for r in scan.rows}
+    assert set(rows) == {("mm", 0), ("mm", 1), ("plain", 0), ("coco", 0)}
+    capped = np.minimum(a[:, 2], 1.0)  # scores above 1 capped (model scores, not probabilities)
+    capped_pts = np.concatenate([a[:, :2], capped[:, None]], 1)
+    expect = keypoints.to_targets(capped_pts, "coco_wholebody133")
+    np.testing.assert_allclose(rows[("mm", 0)].keypoints, expect, rtol=1e-6, atol=1e-4)
+    assert rows[("plain", 0)].raw.person_id == 4
+    assert scan.repairs["nonfinite"] == 1 and scan.repairs["clipped_above_one"] > 0
+    (fail,) = scan.failures
+    assert fail.file.endswith("bad.json") and "20 keypoints per person match no known format" in (
+        fail.message()
+    )
+    forced = scan_data_folder(d, keypoint_format="coco17")
+    assert {r.frame for r in forced.rows} == {"coco"}
+    assert any("133 points, coco17 has 17" in f.message() for f in forced.failures)
+
+
+def test_generic_person_errors_are_one_line() -> None:
+    fk = parse_keypoints(
+        {"people": [{"keypoints": [[1, 2]] * 17}, {"keypoints": "x"}, {"bbox": []}]}, "k.json"
+    )
+    msgs = [str(e) for e in fk.errors]
+    assert "has [x, y] keypoints but no keypoint_scores" in msgs[0]
+    assert "keypoints is a str" in msgs[1] and "keypoints is missing" in msgs[2]
+    assert all(m.startswith("k.json: people[") and "\n" not in m for m in msgs)
+    with pytest.raises(KeypointError, match="top level is a list, but not of keypoint instances"):
+        parse_keypoints([1, 2], "k.json")
