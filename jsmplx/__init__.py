@@ -15,6 +15,7 @@ from . import synthetic as synthetic
 from . import vposer as vposer
 from ._camera import estimate_depth as estimate_depth
 from ._camera import project as project
+from ._cli import main as main
 from ._config import FitConfig as FitConfig
 from ._config import load_config as load_config
 from ._data import Batch as Batch
@@ -99,6 +100,7 @@ __all__ = [
     "vposer",
     "estimate_depth",
     "project",
+    "main",
     "FitConfig",
     "load_config",
     "Batch",

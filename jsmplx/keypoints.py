@@ -18,7 +18,7 @@ midpoint of two keypoints. Facts used, with sources:
   no MidHip and no feet. OpenPose's neck is the midpoint of the COCO shoulders (maintainer's
   answer in openpose issue #1537); BODY_25's MidHip is the same construction on the hips
   (also the common convention, e.g. Pose2Mesh issues #16 / #28), so a COCO-layout MidHip is
-  derived as the midpoint of the two hips.
+  derived as the midpoint of the two hips — drawn, but not fitted (:data:`MIDHIP_WEIGHT`).
 * **COCO-17** (MMPose ``configs/_base_/datasets/coco.py``; REFERENCE §10): nose, left/right
   eye, left/right ear, shoulders, elbows, wrists, hips, knees, ankles, each pair left first.
   COCO hips are annotated on the body's surface, lower and more lateral than the SMPL-X hip
@@ -57,13 +57,14 @@ __all__ = [
     "detector_points",
 ]
 
-MIDHIP_WEIGHT = {"openpose": 1.0, "coco": 0.0}
-"""Weight of the MidHip (pelvis) point derived as the midpoint of two hips, relative to
-OpenPose's own MidHip (weight 1 in SMPLify-X): 1 for OpenPose's COCO-18 model (its hips are
-the ones BODY_25's MidHip is built from), 0 for COCO detectors, whose surface hips are lower
-and wider than the SMPL-X hip joints (with weight 1 the midpoint pulled the pelvis down:
-body PA-MPJPE +20 % on coco17 and +11 % on coco_wholebody133 in ``benchmarks/formats.py``,
-RESULTS.md). With weight 0 the point is still written (it is drawn on overlays) but not fitted."""
+MIDHIP_WEIGHT = 0.0
+"""Weight of the MidHip point derived as the midpoint of two hips, relative to OpenPose's own
+MidHip (weight 1 in SMPLify-X, fitted to the SMPL-X pelvis). Zero: the midpoint of two hips is
+not the SMPL-X pelvis (COCO's surface hips are lower and wider; even the SMPL-X hip joints'
+midpoint lies below the pelvis joint), and fitting it pulled the pelvis down. Measured in
+``benchmarks/formats.py`` (RESULTS.md, 48 frames): body PA-MPJPE with weight 1 / weight 0 was
+138.9 / 123.8 mm for coco17, 107.0 / 98.7 mm for coco_wholebody133 and 138.0 / 120.7 mm for
+openpose18. The point is still written (it is drawn on overlays) but carries no weight."""
 
 OPENPOSE137_SLOTS = {"body": slice(0, 25), "left_hand": slice(25, 46),
                      "right_hand": slice(46, 67), "face": slice(67, 137)}  # fmt: skip
@@ -142,7 +143,7 @@ def _openpose18() -> KeypointFormat:
     rh, lh = _OPENPOSE18.index("right_hip"), _OPENPOSE18.index("left_hip")
     return KeypointFormat(
         "openpose18", _OPENPOSE18, tuple(slots), (1.0,) * 18,
-        derived=((_BODY25["mid_hip"], rh, lh, MIDHIP_WEIGHT["openpose"]),),
+        derived=((_BODY25["mid_hip"], rh, lh, MIDHIP_WEIGHT),),
         description="OpenPose COCO-18 body (the older OpenPose COCO model): no MidHip, no feet",
     )  # fmt: skip
 
@@ -151,7 +152,7 @@ def _coco17() -> KeypointFormat:
     slots, weights = _coco_body()
     return KeypointFormat(
         "coco17", _COCO17, tuple(slots), tuple(weights),
-        derived=((_BODY25["neck"], 5, 6, 1.0), (_BODY25["mid_hip"], 11, 12, MIDHIP_WEIGHT["coco"])),
+        derived=((_BODY25["neck"], 5, 6, 1.0), (_BODY25["mid_hip"], 11, 12, MIDHIP_WEIGHT)),
         surface_hips=(11, 12),
         description="COCO-17 body keypoints (MMPose 'coco'): no neck, mid-hip, feet, hands, face",
     )  # fmt: skip
@@ -173,7 +174,7 @@ def _coco_wholebody133() -> KeypointFormat:
     weights = [1.0] * len(slots)
     return KeypointFormat(
         "coco_wholebody133", tuple(names), tuple(slots), tuple(weights),
-        derived=((_BODY25["neck"], 5, 6, 1.0), (_BODY25["mid_hip"], 11, 12, MIDHIP_WEIGHT["coco"])),
+        derived=((_BODY25["neck"], 5, 6, 1.0), (_BODY25["mid_hip"], 11, 12, MIDHIP_WEIGHT)),
         surface_hips=(11, 12),
         description="COCO-WholeBody 133 (RTMPose, DWPose, ViTPose whole-body): body 17, feet "
         "6, face 68, hands 2 x 21",

@@ -663,3 +663,41 @@ def test_procrustes_recovers_similarity() -> None:
     q *= np.sign(np.linalg.det(q))
     pred = 2.5 * gt @ q.T + [1.0, -2.0, 3.0]
     np.testing.assert_allclose(procrustes_align(pred, gt), gt, atol=1e-10)
+
+
+def test_real_openpose_photos_all_persons_and_scene(tmp_path: pathlib.Path) -> None:
+    # Real OpenPose output (tests/data/real_openpose): every person is fitted, the tiny negative
+    # face confidences are repaired with a warning and counted, and each image gets one scene
+    # picture holding all its persons (z-buffered), also re-made by `jsmplx render`.
+    from jsmplx._pipeline import scene_path
+    from jsmplx._render import load_image
+
+    data, out = HERE / "data" / "real_openpose", tmp_path / "out"
+    assert run_main(["fit", "--data-folder", str(data), "--output-folder", str(out),
+                     "--batch-size", "4", "--focal-length", "200", "--no-progress",
+                     "-q"]) == 0  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["persons"]["fitted"] == 5 and summary["failures"] == []
+    assert summary["keypoint_repairs"]["negative_confidence"] == 14
+    assert summary["keypoint_formats"] == {"openpose25": 2}
+    assert summary["warnings"] == [
+        f"{data / 'keypoints' / 'im1857_keypoints.json'}: people[1].face_keypoints_2d: "
+        "14 negative confidences set to 0"
+    ]
+    for stem, n in (("im1097", 1), ("im1857", 4)):
+        image = load_image(data / "images" / f"{stem}.jpg")
+        scene = np.asarray(Image.open(scene_path(out, stem)))
+        assert scene.shape == image.shape
+        for p in range(n):
+            with np.load(_write.person_paths(out, stem, p)["npz"]) as z:
+                t, f, c = z["camera_translation"][0], float(z["focal_length"]), z["camera_center"]
+                assert int(z["person_id"]) == -1 and str(z["keypoint_format"]) == "openpose25"
+            u, v = (f * t[:2] / t[2] + c).round().astype(int)  # the sphere's centre
+            if 0 <= u < image.shape[1] and 0 <= v < image.shape[0]:
+                assert np.abs(scene[v, u].astype(int) - image[v, u]).max() > 10, (stem, p)
+        overlay = np.asarray(Image.open(_write.person_paths(out, stem, 0)["overlay"]))
+        assert scene.shape == overlay.shape
+    first = np.asarray(Image.open(scene_path(out, "im1857")))
+    scene_path(out, "im1857").unlink()
+    assert main(["render", "--results", str(out), "--data-folder", str(data), "-q"]) == 0
+    np.testing.assert_array_equal(np.asarray(Image.open(scene_path(out, "im1857"))), first)

@@ -77,7 +77,7 @@ def test_midpoints_and_weights() -> None:
     pts[12] = [20.0, 84.0, 0.6]
     o = keypoints.to_openpose137(pts, f)
     np.testing.assert_allclose(o[8, :2], [16.0, 82.0])
-    assert o[8, 2] == pytest.approx(0.6 * keypoints.MIDHIP_WEIGHT["coco"])
+    assert o[8, 2] == pytest.approx(0.6 * keypoints.MIDHIP_WEIGHT)
     assert o[12, 2] == pytest.approx(0.8) and o[9, 2] == pytest.approx(0.6)  # hips kept...
     assert set(openpose.zero_weight_targets()) >= {9, 12}  # ...with no data weight
 

@@ -1,6 +1,10 @@
-"""OpenPose joint maps: the SMPLify-X tables, and the SMPL+H / SMPL maps derived from them."""
+"""OpenPose joint maps (the SMPLify-X tables, the SMPL+H / SMPL maps derived from them) and
+real OpenPose output."""
 
 from __future__ import annotations
+
+import json
+import pathlib
 
 import numpy as np
 
@@ -59,3 +63,29 @@ def test_keypoints_to_targets_order():
     np.testing.assert_array_equal(t[67:118], face[17:68])
     np.testing.assert_array_equal(t[118:], face[:17])
     assert set(openpose.zero_weight_targets()) == {1, 9, 12}
+
+
+REAL = pathlib.Path(__file__).resolve().parent / "data" / "real_openpose"
+
+
+def test_real_openpose_output_is_read_whole():
+    # Two real photos with the detections OpenPose wrote (tests/data/real_openpose/README.md):
+    # 1 + 4 persons; person 1 of im1857 has 14 face points with tiny negative confidences.
+    from jsmplx._openpose_io import read_keypoints, smplifyx_targets
+
+    raw = json.loads((REAL / "keypoints" / "im1857_keypoints.json").read_text())
+    conf = np.asarray(raw["people"][1]["face_keypoints_2d"]).reshape(70, 3)[:, 2]
+    assert (conf < 0).sum() == 14 and conf.min() > -1e-3  # what OpenPose wrote
+    counts = {}
+    for stem, n in (("im1097", 1), ("im1857", 4)):
+        fk = read_keypoints(REAL / "keypoints" / f"{stem}_keypoints.json")
+        assert len(fk.people) == n and not fk.errors
+        counts[stem] = fk.repairs["negative_confidence"]
+        for p in fk.people:
+            t = smplifyx_targets(p)
+            assert np.isfinite(t).all() and (t[:, 2] >= 0).all()
+            assert (t[:25, 2] > 0).sum() >= 8  # enough body points to fit every person
+    assert counts == {"im1097": 0, "im1857": 14}
+    p1 = read_keypoints(REAL / "keypoints" / "im1857_keypoints.json").people[1]
+    np.testing.assert_array_equal(p1.face[conf < 0, 2], 0.0)
+    np.testing.assert_array_equal(p1.face[conf >= 0, 2], conf[conf >= 0].astype(np.float32))

@@ -164,3 +164,34 @@ def test_empty_inputs() -> None:
         None, np.zeros((0, 3)), np.zeros((0, 3), int), 10.0, (5, 5), size=(10, 8)
     )
     assert img.shape == (8, 10, 3) and (img == 128).all()
+
+
+def test_scene_is_one_z_buffer_over_all_persons() -> None:
+    # Two "persons" that overlap on screen and interpenetrate in depth (a sphere and a triangle
+    # cutting through it): the scene must show, per pixel, the person the brute-force ray
+    # caster finds nearest, in that person's colour, and match each person's own overlay where
+    # only that person is seen.
+    v, faces = _scene()
+    nv = len(v) - 3
+    a = (v[:nv], faces[:-1])
+    b = (v[nv:], np.array([[0, 1, 2]]))
+    f, c, size = 60.0, (23.7, 18.2), (48, 36)
+    bg = np.random.default_rng(1).integers(0, 255, (36, 48, 3), dtype=np.uint8)
+    colors = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    scene = R.render_scene(bg, [a, b], f, c, colors=colors, alpha=1.0)
+    depth, face = _brute_force(v, faces, f, c, size)
+    owner = np.where(face < 0, -1, np.where(face == len(faces) - 1, 1, 0))
+    inside = R.rasterize(v, faces, f, c, size).mask == (face >= 0)
+    red, blue = scene[..., 0].astype(int), scene[..., 2].astype(int)
+    sel = inside & (owner == 0)
+    assert sel.sum() > 300 and (red[sel] > 0).all() and (blue[sel] == 0).all()
+    sel = inside & (owner == 1)
+    assert sel.sum() > 100 and (blue[sel] > 0).all() and (red[sel] == 0).all()
+    np.testing.assert_array_equal(scene[inside & (owner < 0)], bg[inside & (owner < 0)])
+    # where only person a is in view, the scene equals a's own overlay with a's colour
+    only_a = R.rasterize(*b, f, c, size).face < 0
+    ras_a = R.rasterize(*a, f, c, size)
+    own = R.shade(ras_a, *a, color=(1.0, 0.0, 0.0))
+    m = only_a & ras_a.mask
+    np.testing.assert_allclose(scene[m] / 255.0, own[m], atol=1 / 255 + 1e-9)
+    assert R.person_colors(3).shape == (3, 3) and len({tuple(x) for x in R.person_colors(5)}) == 5
