@@ -495,6 +495,10 @@ def _cmd_fit(args: argparse.Namespace, engine_factory: Any) -> int:
         _err("fit: --image-size needs two positive integers W H")
         return EXIT_USAGE
     opts = _run_options(args, run, str(data), str(out))
+    if opts.keypoint_format is not None and opts.keypoint_format not in _keypoint_formats():
+        _err(f"{args.config}: keypoint_format {opts.keypoint_format!r} is not one of "
+             f"{', '.join(_keypoint_formats())}")  # fmt: skip
+        return EXIT_USAGE
     summary = run_fit(opts, cfg, engine_factory, quiet=args.quiet)
     return summary.exit_code
 

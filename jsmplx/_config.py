@@ -160,6 +160,7 @@ RUN_KEYS = (
     "max_persons",
     "img_folder",
     "keyp_folder",
+    "keypoint_format",
     "result_folder",
     "mesh_folder",
     "save_meshes",

@@ -701,3 +701,33 @@ def test_real_openpose_photos_all_persons_and_scene(tmp_path: pathlib.Path) -> N
     scene_path(out, "im1857").unlink()
     assert main(["render", "--results", str(out), "--data-folder", str(data), "-q"]) == 0
     np.testing.assert_array_equal(np.asarray(Image.open(scene_path(out, "im1857"))), first)
+
+
+def test_keypoint_format_flag_and_config_key(
+    tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # An MMPose whole-body result beside an OpenPose file: both fitted; the flag forces one
+    # format, and a config file naming an unknown format is a usage error.
+    rng = np.random.default_rng(5)
+    data, out = tmp_path / "data", tmp_path / "out"
+    _good_folder(data, 1)
+    xy = rng.uniform([20.0, 15.0], [60.0, 45.0], size=(133, 2))
+    _kp(data / "keypoints" / "mm.json",
+        [{"keypoints": xy.tolist(), "keypoint_scores": [0.9] * 133, "bbox": [[0, 0, 80, 60]]}])
+    _png(data / "images" / "mm.png", 80, 60)
+    assert run_main(["fit", "--data-folder", str(data), "--output-folder", str(out),
+                     "--focal-length", "200", "--no-progress", "-q"]) == 0  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["keypoint_formats"] == {"coco_wholebody133": 1, "openpose25": 1}
+    with np.load(_write.person_paths(out, "mm", 0)["npz"]) as z:
+        assert str(z["keypoint_format"]) == "coco_wholebody133"
+        np.testing.assert_allclose(z["keypoints_2d"][7, :2], xy[9], rtol=1e-6)  # left wrist
+    code = run_main(["fit", "--data-folder", str(data), "--output-folder", str(tmp_path / "o2"),
+                     "--keypoint-format", "coco17", "--no-progress", "-q"])  # fmt: skip
+    summary = json.loads((tmp_path / "o2" / "summary.json").read_text())
+    assert code == 1 and summary["persons"]["fitted"] == 0
+    assert {f["kind"] for f in summary["failures"]} == {"format", "length"}
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("keypoint_format: coco99\n")
+    assert main(["fit", "--config", str(cfg), "--data-folder", str(data)]) == 2
+    assert "keypoint_format 'coco99' is not one of" in capsys.readouterr().err

@@ -21,6 +21,7 @@ from jsmplx._openpose_io import (
     read_keypoints,
     smplifyx_targets,
 )
+from jsmplx.keypoints import MIDHIP_WEIGHT
 
 
 def _flat(n: int, start: float = 1.0, conf: float = 0.9) -> list[float]:
@@ -198,7 +199,8 @@ def test_openpose_coco18_body_becomes_body25() -> None:
     np.testing.assert_array_equal(b[12:15], c[11:14])  # left hip, knee, ankle
     np.testing.assert_array_equal(b[15:19], c[14:18])  # eyes, ears
     np.testing.assert_allclose(b[8, :2], (c[8, :2] + c[11, :2]) / 2)  # MidHip: hips' midpoint
-    assert b[8, 2] == pytest.approx(0.6)  # the lower hip confidence
+    # the lower hip confidence, times the derived mid-hip's weight (jsmplx.keypoints)
+    assert b[8, 2] == pytest.approx(0.6 * MIDHIP_WEIGHT)
     np.testing.assert_array_equal(b[19:], 0.0)  # no feet in COCO-18
     with pytest.raises(KeypointError, match="expected openpose25 or openpose18"):
         parse_keypoints({"people": [_person()]}, "x.json", keypoint_format="coco17")
