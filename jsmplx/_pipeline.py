@@ -402,8 +402,9 @@ def result_to_dict(
     d["image"] = row.frame
     d["person"] = int(row.person)
     d["keypoints_path"] = str(row.keypoint_path)
-    d["person_id"] = -1 if row.raw.person_id is None else int(row.raw.person_id)
-    d["keypoint_format"] = row.raw.keypoint_format
+    pid = getattr(row.raw, "person_id", None)  # the detector's track id; -1: none
+    d["person_id"] = -1 if pid is None else int(pid)
+    d["keypoint_format"] = str(getattr(row.raw, "keypoint_format", "openpose25"))
     d["image_path"] = "" if row.image_path is None else str(row.image_path)
     d["mesh_convention"] = conv
     for k, v in result.extras.items():
