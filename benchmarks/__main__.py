@@ -32,7 +32,7 @@ HERE = pathlib.Path(__file__).resolve().parent
 SKIP = {"__init__", "__main__", "_common", "train_demo_vposer"}
 #: The accuracy experiments (they also have ``--quick`` sizes): left out of ``--quick``
 #: unless ``--all``, which keeps the quick run to the speed benchmarks of the suite.
-ACCURACY = {"synthetic", "evaluation", "sweep", "budget"}
+ACCURACY = {"synthetic", "evaluation", "sweep", "budget", "formats", "real_photos"}
 #: Preferred order (cheap first); modules not named here run after, alphabetically.
 ORDER = ("forward", "vposer", "collision", "solvers", "synthetic", "fit", "evaluation", "sweep")
 
