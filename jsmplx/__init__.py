@@ -11,7 +11,6 @@ from . import evaluate as evaluate
 from . import keypoints as keypoints
 from . import openpose as openpose
 from . import priors as priors
-from . import synthetic as synthetic
 from . import vposer as vposer
 from ._camera import estimate_depth as estimate_depth
 from ._camera import project as project
@@ -89,6 +88,15 @@ from ._sweep import plot_sensitivity as plot_sensitivity
 from ._sweep import run_sweep as run_sweep
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str) -> object:
+    """:mod:`jsmplx.synthetic` is imported on first use (it needs trimesh; the rest does not)."""
+    if name == "synthetic":
+        import importlib
+
+        return importlib.import_module(".synthetic", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "collision",

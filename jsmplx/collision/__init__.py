@@ -12,7 +12,6 @@ from ._bvh import find_collisions as find_collisions
 from ._bvh import level_capacities as level_capacities
 from ._bvh import morton_codes as morton_codes
 from ._bvh import morton_order as morton_order
-from ._demo_body import demo_body as demo_body
 from ._parts import SMPLX_IGNORED_PART_PAIRS as SMPLX_IGNORED_PART_PAIRS
 from ._parts import SMPLX_PARENTS as SMPLX_PARENTS
 from ._parts import face_parts_from_weights as face_parts_from_weights
@@ -22,6 +21,15 @@ from ._parts import part_pair_mask as part_pair_mask
 from ._penalty import cone_field as cone_field
 from ._penalty import penetration_penalty as penetration_penalty
 from ._tritri import triangles_intersect as triangles_intersect
+
+
+def demo_body(**kwargs: object) -> tuple:
+    """A standing ellipsoid test body: vertices, faces and face parts
+    (:func:`jsmplx.collision._demo_body.demo_body`; imported on first use, it needs trimesh)."""
+    from ._demo_body import demo_body as build
+
+    return build(**kwargs)  # type: ignore[arg-type]
+
 
 __all__ = [
     "find_collisions",
