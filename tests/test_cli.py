@@ -1,11 +1,11 @@
 """The command line and the pipeline end to end, with a fake fitting engine.
 
-The fake engine (``make_fake_engine``, importable as ``test_cli:make_fake_engine`` with this
-folder on ``sys.path``) places an icosphere in front of the camera at each person's keypoint
-centroid, so robustness, resume and atomicity are tested without the real fitter. Its
-behaviour is steered by environment variables: ``FAKE_BAD_GENDER`` (the factory fails for that
-gender, like a corrupt model file), ``FAKE_INTERRUPT_AFTER`` (Ctrl-C after N fitted persons),
-``FAKE_FAIL_FRAME`` (fit_batch raises for a batch holding that frame).
+The fake engine (``make_fake_engine``, passed to :func:`jsmplx._cli.main` as a Python object,
+the way a user plugs in an engine of their own) places an icosphere in front of the camera at
+each person's keypoint centroid, so robustness, resume and atomicity are tested without the real
+fitter. Its behaviour is steered by environment variables: ``FAKE_BAD_GENDER`` (the factory
+fails for that gender, like a corrupt model file), ``FAKE_INTERRUPT_AFTER`` (Ctrl-C after N
+fitted persons), ``FAKE_FAIL_FRAME`` (fit_batch raises for a batch holding that frame).
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from jsmplx._pipeline import EngineOptions, FitEngine, PersonResult, RunOptions,
 
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
-ENGINE = "test_cli:make_fake_engine"
 FIT_LOG: list[tuple[str, int]] = []
 REFERENCE_KEYS = (
     "camera_rotation",
@@ -205,15 +204,13 @@ def _good_folder(d: pathlib.Path, n: int = 3) -> dict[str, tuple[int, int]]:
 
 
 def _fit(data: pathlib.Path, out: pathlib.Path, *extra: str) -> int:
-    return main(
+    return run_main(
         [
             "fit",
             "--data-folder",
             str(data),
             "--output-folder",
             str(out),
-            "--engine",
-            ENGINE,
             "--focal-length",
             "200",
             "--batch-size",
@@ -238,6 +235,11 @@ def _is_plain(obj: object) -> bool:
     return isinstance(obj, (str, int, float, bool, type(None)))
 
 
+def run_main(argv: list[str]) -> int:
+    """``jsmplx`` in this process with the fake engine (and fake demo frames) passed as objects."""
+    return main(argv, engine_factory=make_fake_engine, demo_writer=write_fake_frames)
+
+
 # --------------------------------------------------------------------------- tests
 
 
@@ -247,15 +249,14 @@ def test_end_to_end_subprocess(tmp_path: pathlib.Path) -> None:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), str(ROOT)])}
     cmd = [
         sys.executable,
-        "-m",
-        "jsmplx",
+        "-c",
+        "import sys; from jsmplx._cli import main; from test_cli import make_fake_engine; "
+        "sys.exit(main(sys.argv[1:], engine_factory=make_fake_engine))",
         "fit",
         "--data_folder",
         str(data),
         "--output_folder",
         str(out),
-        "--engine",
-        ENGINE,
         "--focal_length",
         "200",
         "--batch_size",
@@ -316,7 +317,12 @@ def _bad_corpus(d: pathlib.Path) -> dict[str, str]:
     bad[str(frame("wronglen", {"people": [p]}))] = (
         "people[0].hand_left_keypoints_2d has 60 values, expected 63"
     )
-    bad[str(frame("nan", good.replace("0.9", "NaN", 1)))] = "NaN"
+    # Detector output as it occurs is repaired, not rejected (test_bad_input_corpus checks the
+    # warnings and counts): a NaN coordinate, tiny negative face confidences as OpenPose writes.
+    frame("nan", good.replace("0.9", "NaN", 1))
+    neg = _person(rng, 64, 48)
+    neg["face_keypoints_2d"][2::3] = [-1.7e-4] * 3 + [0.5] * 67  # type: ignore[index]
+    frame("negconf", {"version": 1.2, "people": [neg]})
     bad[str(frame("nobody", {"version": 1.3, "people": []}))] = "no people"
     zero = _person(rng, 64, 48, hands=False, face_keypoints_2d=[])
     zero["pose_keypoints_2d"] = [0.0] * 75
@@ -347,8 +353,14 @@ def test_bad_input_corpus(
     for file, text in bad.items():
         assert any(file in m and text in m for m in messages), (file, messages)
         assert any(file in line and text in line for line in lines), (file, err)
-    assert summary["frames"]["fitted"] == 3
-    assert _persons_done(out) == {("good0", 0), ("good1", 0), ("good1", 1), ("good2", 0)}
+    assert summary["frames"]["fitted"] == 5
+    assert _persons_done(out) == {
+        ("good0", 0), ("good1", 0), ("good1", 1), ("good2", 0), ("nan", 0), ("negconf", 0)
+    }  # fmt: skip
+    assert summary["keypoint_repairs"] == {"nonfinite": 1, "negative_confidence": 3}
+    warned = [w for w in summary["warnings"] if "negconf_keypoints.json" in w or "nan_" in w]
+    assert len(warned) == 2 and all("\n" not in w for w in warned)
+    assert any("people[0].face_keypoints_2d: 3 negative confidences set to 0" in w for w in warned)
     assert ("male", 0) not in _persons_done(out)
     assert list(_write.tmp_files(out)) == []
     # The keypoints-without-image frame is fitted when --image-size is given (grey overlay).
@@ -364,15 +376,13 @@ def test_engine_error_fails_only_its_batch(
     _good_folder(data, 3)
     monkeypatch.setenv("FAKE_FAIL_FRAME", "good2")
     assert (
-        main(
+        run_main(
             [
                 "fit",
                 "--data-folder",
                 str(data),
                 "--output-folder",
                 str(out),
-                "--engine",
-                ENGINE,
                 "--batch-size",
                 "1",
                 "--no-progress",
@@ -399,24 +409,19 @@ def test_nothing_fitted_exits_nonzero(
     summary = json.loads((out / "summary.json").read_text())
     assert summary["failures"][0]["kind"] == "missing_folder"
     assert summary["exit_code"] == 1
-    # An engine that cannot be imported: every frame fails, named, exit code 1.
+    # An engine factory that cannot build any engine: every frame fails, named, exit code 1.
     _good_folder(tmp_path / "d2", 1)
-    assert (
-        main(
-            [
-                "fit",
-                "--data-folder",
-                str(tmp_path / "d2"),
-                "--output-folder",
-                str(out),
-                "--engine",
-                "no_such_module:make",
-                "--no-progress",
-            ]
-        )
-        == 1
-    )
-    assert "no_such_module" in capsys.readouterr().err
+
+    def broken(options: EngineOptions) -> FitEngine:
+        raise RuntimeError("engine weights/broken.bin: cannot be read")
+
+    argv = ["fit", "--data-folder", str(tmp_path / "d2"), "--output-folder", str(out),
+            "--no-progress"]  # fmt: skip
+    assert main(argv, engine_factory=broken) == 1
+    assert "engine weights/broken.bin: cannot be read" in capsys.readouterr().err
+    # The engine is a Python object now: a module:callable string is no option any more.
+    with pytest.raises(SystemExit):
+        main([*argv, "--engine", "test_cli:make_fake_engine"])
 
 
 def test_resume_skips_finished_persons(tmp_path: pathlib.Path) -> None:
@@ -510,15 +515,13 @@ def test_interrupt_keeps_completed_and_resumes(
     data, out = tmp_path / "data", tmp_path / "out"
     _good_folder(data, 3)
     monkeypatch.setenv("FAKE_INTERRUPT_AFTER", "2")
-    code = main(
+    code = run_main(
         [
             "fit",
             "--data-folder",
             str(data),
             "--output-folder",
             str(out),
-            "--engine",
-            ENGINE,
             "--focal-length",  # the resuming run below has the same settings
             "200",
             "--batch-size",
@@ -600,7 +603,7 @@ def test_reference_config_and_underscore_flags(
     _good_folder(data, 1)
     cfg = tmp_path / "fit_smplx.yaml"
     cfg.write_text(REFERENCE_YAML + "some_new_key: 3\n")
-    code = main(
+    code = run_main(
         [
             "fit",
             "--config",
@@ -609,8 +612,6 @@ def test_reference_config_and_underscore_flags(
             str(data),
             "--output_folder",
             str(out),
-            "--engine",
-            ENGINE,
             "--use_face_contour",
             "True",
             "--no-collision",
@@ -653,17 +654,13 @@ def test_render_and_demo_commands(tmp_path: pathlib.Path) -> None:
     assert again.shape[:2][::-1] == sizes["good1"]
     np.testing.assert_array_equal(again, first)  # re-rendered from the opengl mesh file
     demo = tmp_path / "demo"
-    code = main(
+    code = run_main(
         [
             "demo",
             "--frames",
             "2",
             "--output-folder",
             str(demo),
-            "--engine",
-            ENGINE,
-            "--synthetic",
-            "test_cli:write_fake_frames",
             "--focal-length",
             "200",
             "--no-progress",
@@ -734,3 +731,71 @@ def test_procrustes_recovers_similarity() -> None:
     q *= np.sign(np.linalg.det(q))
     pred = 2.5 * gt @ q.T + [1.0, -2.0, 3.0]
     np.testing.assert_allclose(procrustes_align(pred, gt), gt, atol=1e-10)
+
+
+def test_real_openpose_photos_all_persons_and_scene(tmp_path: pathlib.Path) -> None:
+    # Real OpenPose output (tests/data/real_openpose): every person is fitted, the tiny negative
+    # face confidences are repaired with a warning and counted, and each image gets one scene
+    # picture holding all its persons (z-buffered), also re-made by `jsmplx render`.
+    from jsmplx._pipeline import scene_path
+    from jsmplx._render import load_image
+
+    data, out = HERE / "data" / "real_openpose", tmp_path / "out"
+    assert run_main(["fit", "--data-folder", str(data), "--output-folder", str(out),
+                     "--batch-size", "4", "--focal-length", "200", "--no-progress",
+                     "-q"]) == 0  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["persons"]["fitted"] == 5 and summary["failures"] == []
+    assert summary["keypoint_repairs"]["negative_confidence"] == 14
+    assert summary["keypoint_formats"] == {"openpose25": 2}
+    assert summary["warnings"] == [
+        f"{data / 'keypoints' / 'im1857_keypoints.json'}: people[1].face_keypoints_2d: "
+        "14 negative confidences set to 0"
+    ]
+    for stem, n in (("im1097", 1), ("im1857", 4)):
+        image = load_image(data / "images" / f"{stem}.jpg")
+        scene = np.asarray(Image.open(scene_path(out, stem)))
+        assert scene.shape == image.shape
+        for p in range(n):
+            with np.load(_write.person_paths(out, stem, p)["npz"]) as z:
+                t, f, c = z["camera_translation"][0], float(z["focal_length"]), z["camera_center"]
+                assert int(z["person_id"]) == -1 and str(z["keypoint_format"]) == "openpose25"
+            u, v = (f * t[:2] / t[2] + c).round().astype(int)  # the sphere's centre
+            if 0 <= u < image.shape[1] and 0 <= v < image.shape[0]:
+                assert np.abs(scene[v, u].astype(int) - image[v, u]).max() > 10, (stem, p)
+        overlay = np.asarray(Image.open(_write.person_paths(out, stem, 0)["overlay"]))
+        assert scene.shape == overlay.shape
+    first = np.asarray(Image.open(scene_path(out, "im1857")))
+    scene_path(out, "im1857").unlink()
+    assert main(["render", "--results", str(out), "--data-folder", str(data), "-q"]) == 0
+    np.testing.assert_array_equal(np.asarray(Image.open(scene_path(out, "im1857"))), first)
+
+
+def test_keypoint_format_flag_and_config_key(
+    tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # An MMPose whole-body result beside an OpenPose file: both fitted; the flag forces one
+    # format, and a config file naming an unknown format is a usage error.
+    rng = np.random.default_rng(5)
+    data, out = tmp_path / "data", tmp_path / "out"
+    _good_folder(data, 1)
+    xy = rng.uniform([20.0, 15.0], [60.0, 45.0], size=(133, 2))
+    _kp(data / "keypoints" / "mm.json",
+        [{"keypoints": xy.tolist(), "keypoint_scores": [0.9] * 133, "bbox": [[0, 0, 80, 60]]}])
+    _png(data / "images" / "mm.png", 80, 60)
+    assert run_main(["fit", "--data-folder", str(data), "--output-folder", str(out),
+                     "--focal-length", "200", "--no-progress", "-q"]) == 0  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["keypoint_formats"] == {"coco_wholebody133": 1, "openpose25": 1}
+    with np.load(_write.person_paths(out, "mm", 0)["npz"]) as z:
+        assert str(z["keypoint_format"]) == "coco_wholebody133"
+        np.testing.assert_allclose(z["keypoints_2d"][7, :2], xy[9], rtol=1e-6)  # left wrist
+    code = run_main(["fit", "--data-folder", str(data), "--output-folder", str(tmp_path / "o2"),
+                     "--keypoint-format", "coco17", "--no-progress", "-q"])  # fmt: skip
+    summary = json.loads((tmp_path / "o2" / "summary.json").read_text())
+    assert code == 1 and summary["persons"]["fitted"] == 0
+    assert {f["kind"] for f in summary["failures"]} == {"format", "length"}
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("keypoint_format: coco99\n")
+    assert main(["fit", "--config", str(cfg), "--data-folder", str(data)]) == 2
+    assert "keypoint_format 'coco99' is not one of" in capsys.readouterr().err

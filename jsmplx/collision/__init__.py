@@ -7,6 +7,7 @@ eq. (1)–(4) on those pairs.
 """
 
 from ._brute import find_collisions_brute_force as find_collisions_brute_force
+from ._bvh import _detect as find_collisions_with_level_counts
 from ._bvh import find_collisions as find_collisions
 from ._bvh import level_capacities as level_capacities
 from ._bvh import morton_codes as morton_codes
@@ -21,9 +22,20 @@ from ._penalty import cone_field as cone_field
 from ._penalty import penetration_penalty as penetration_penalty
 from ._tritri import triangles_intersect as triangles_intersect
 
+
+def demo_body(**kwargs: object) -> tuple:
+    """A standing ellipsoid test body: vertices, faces and face parts
+    (:func:`jsmplx.collision._demo_body.demo_body`; imported on first use, it needs trimesh)."""
+    from ._demo_body import demo_body as build
+
+    return build(**kwargs)  # type: ignore[arg-type]
+
+
 __all__ = [
     "find_collisions",
     "find_collisions_brute_force",
+    "find_collisions_with_level_counts",
+    "demo_body",
     "penetration_penalty",
     "cone_field",
     "triangles_intersect",
