@@ -3,12 +3,13 @@
 The public API is stated here once; modules whose names start with ``_`` are private.
 Sub-modules with their own public API: :mod:`jsmplx.vposer`, :mod:`jsmplx.priors`,
 :mod:`jsmplx.collision`, :mod:`jsmplx.openpose`, :mod:`jsmplx.synthetic`,
-:mod:`jsmplx.evaluate`.
+:mod:`jsmplx.evaluate`, :mod:`jsmplx.sequence`.
 """
 
 from . import collision as collision
 from . import openpose as openpose
 from . import priors as priors
+from . import sequence as sequence
 from . import vposer as vposer
 from ._camera import estimate_depth as estimate_depth
 from ._camera import project as project

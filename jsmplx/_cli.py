@@ -46,6 +46,13 @@ def _str2bool(v: str) -> bool:
 
 def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
     """Flags shared by ``fit`` and ``demo``."""
+    p.add_argument(
+        "--sequence",
+        action="store_true",
+        help="the frames are a video: track persons, fit each track with temporal terms and "
+        "one shape, write animations/track_<id>.npz (AMASS SMPL-X layout); demo: a "
+        "synthetic video of two walking persons whose paths cross",
+    )
     g = p.add_argument_group("model and prior")
     g.add_argument(
         "--model-folder",
@@ -498,6 +505,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         _err("fit: --image-size needs two positive integers W H")
         return EXIT_USAGE
     opts = _run_options(args, run, str(data), str(out))
+    if args.sequence:
+        from .sequence._demo import fit_sequence_command
+
+        return fit_sequence_command(opts, cfg, quiet=args.quiet)
     summary = run_fit(opts, cfg, _engine_factory(args.engine), quiet=args.quiet)
     return summary.exit_code
 
@@ -524,6 +535,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.frames < 1:
         _err("demo: --frames must be >= 1")
         return EXIT_USAGE
+    if args.sequence:
+        from .sequence._demo import demo_sequence_command
+
+        return demo_sequence_command(args, cfg)
     out = pathlib.Path(args.output_folder)
     data = out / "data"
     if args.overwrite or not (data / "keypoints").is_dir():

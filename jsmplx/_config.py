@@ -107,6 +107,18 @@ class FitConfig:
     gtol: float = 1e-9
     # Batching.
     batch_size: int = 8
+    # Video (``jsmplx fit --sequence``, jsmplx.sequence): temporal weights (λ, squared in the
+    # objective) and the window solver; defaults chosen by benchmarks/sequence.py.
+    temporal_joint_velocity: float = 0.0
+    temporal_joint_acceleration: float = 1000.0
+    temporal_pose_velocity: float = 30.0
+    temporal_transl_acceleration: float = 3000.0
+    sequence_window: int = 16
+    sequence_stride: int = 12
+    sequence_init_iters: int = 30
+    sequence_iters: int = 30
+    sequence_max_gap: int = 15
+    sequence_frame_rate: float = 30.0
 
     @property
     def num_stages(self) -> int:
@@ -131,6 +143,11 @@ class FitConfig:
             raise ConfigError(f"{source}: num_pca_comps must be in 1..45, got {self.num_pca_comps}")
         if self.maxiters < 1:
             raise ConfigError(f"{source}: maxiters must be >= 1, got {self.maxiters}")
+        if not 1 <= self.sequence_stride <= self.sequence_window or self.sequence_window < 3:
+            raise ConfigError(
+                f"{source}: sequence_window must be >= 3 and sequence_stride in 1..window, "
+                f"got {self.sequence_window} / {self.sequence_stride}"
+            )
         return self
 
     def to_dict(self) -> dict[str, Any]:
