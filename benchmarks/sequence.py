@@ -183,8 +183,8 @@ def main(argv: list[str] | None = None) -> None:
         opts = sq.SequenceOptions(window=cfg.sequence_window, stride=cfg.sequence_stride,
                                   init_iters=cfg.sequence_init_iters, iters=cfg.sequence_iters)
         rows3 = [_row("per-frame", base, None, "")]
-        grid = [(0, 100, 10, 100), (0, 300, 10, 300), (0, 1000, 10, 1000), (0, 1000, 30, 3000),
-                (30, 1000, 30, 3000), (0, 3000, 30, 3000), (0, 1000, 0, 1000)]  # fmt: skip
+        grid = [(0, 300, 10, 300), (0, 1000, 10, 1000), (0, 1000, 30, 3000),
+                (30, 1000, 30, 3000), (0, 3000, 30, 3000)]  # fmt: skip
         for wv, wa, wp, wt in grid:
             tw = sq.default_temporal_weights(wv, wa, wp, wt)
             r = sq.fit_tracks(model, [tg3], np.asarray(s3.image_size, float), prior=prior,

@@ -122,10 +122,12 @@ def fit_tracks(
     if temporal is None:
         temporal = default_temporal_weights(dtype=dtype)
     targets = [np.asarray(t, np.float64) for t in targets]
-    if isinstance(image_sizes, np.ndarray | tuple | list) and np.ndim(image_sizes) == 1:
-        sizes = [np.broadcast_to(np.asarray(image_sizes, np.float64), (len(t), 2)) for t in targets]
+    per_track = isinstance(image_sizes, list | tuple) and all(np.ndim(s) == 2 for s in image_sizes)
+    if per_track:
+        sizes = [np.asarray(s, np.float64).reshape(-1, 2) for s in image_sizes]
     else:
-        sizes = [np.asarray(s, np.float64).reshape(-1, 2) for s in image_sizes]  # type: ignore[union-attr]
+        one = np.asarray(image_sizes, np.float64).reshape(2)
+        sizes = [np.broadcast_to(one, (len(t), 2)) for t in targets]
     seen = [(np.nan_to_num(t[..., 2]) > 0).any(-1) for t in targets]
 
     # 1. per-frame warm start of all detected frames

@@ -113,8 +113,8 @@ def make_sequence(
 ) -> SyntheticSequence:
     """A synthetic video of ``persons`` (1 or 2) walking bodies (module docstring).
 
-    Person 0 walks left to right; person 1, farther away, right to left, so their paths
-    cross at mid-sequence. ``occlusion`` frames around the middle (one person: around the
+    Person 0 walks left to right; person 1, 30 % farther away, right to left, at up to 1 m/s,
+    so their paths cross at mid-sequence. ``occlusion`` frames around the middle (one person: around the
     first third) the farthest person is not detected at all. ``drop_prob`` drops single
     points, ``noise_px`` is the Gaussian noise of the detected points.
     """
@@ -139,9 +139,11 @@ def make_sequence(
     gts = []
     for p in range(persons):
         depth = focal_length * 1.7 / (0.62 * h) * (1.0 + 0.3 * p)
+        # walk at up to 1 m/s, crossing x = 0 at mid-sequence, within ±28 % of the width
         half = 0.28 * w * depth / focal_length
+        speed = min(1.0, 2 * half * fps / max(n_frames - 1, 1))
         sign = 1.0 if p == 0 else -1.0
-        x = sign * np.linspace(-half, half, n_frames)
+        x = sign * speed * (t - (n_frames - 1) / 2) / fps
         yaw0 = (-35.0, 25.0) if p == 0 else (30.0, -20.0)
         pose, yaw = motion_angles(
             n_frames, fps=fps, phase=float(rng.uniform(0, 2 * np.pi)), yaw_deg=yaw0

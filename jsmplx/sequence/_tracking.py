@@ -87,7 +87,9 @@ class _Live:
         bo, bn = keypoint_box(self.keypoints), keypoint_box(kp)
         if bo is not None and bn is not None and self.frames:
             step = ((bn[:2] + bn[2:]) - (bo[:2] + bo[2:])) / 2 / max(frame - self.last_frame, 1)
-            self.velocity = smoothing * step + (1 - smoothing) * self.velocity
+            # the first estimate is the first step; later ones are smoothed
+            a = smoothing if len(self.frames) > 1 else float(smoothing > 0)
+            self.velocity = a * step + (1 - a) * self.velocity
         # keep the last position of points missing from this detection
         merged = np.where(kp[:, 2:3] > 0, kp, self.predict(frame))
         self.keypoints, self.last_frame = merged, frame
