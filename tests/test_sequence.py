@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 import jsmplx
+import jsmplx._cli
 from jsmplx import sequence as sq
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -299,3 +300,24 @@ def test_cli_demo_sequence(tmp_path: pathlib.Path) -> None:
         frame = tr["missing_frames"][0] if tr["missing_frames"] else tr["first_frame"]
         res = np.load(out / "results" / frame / f"{tr['track']:03d}.npz")
         assert bool(res["missing_detection"]) == bool(tr["missing_frames"])
+
+
+def test_cli_fit_sequence_bad_input(tmp_path: pathlib.Path) -> None:
+    """Bad keypoint files are named in one line each; with nothing left to fit the exit code
+    says so and the summary is still written."""
+    kp = tmp_path / "data" / "keypoints"
+    kp.mkdir(parents=True)
+    (kp / "f_00000_keypoints.json").write_text("{not json")
+    (kp / "f_00001_keypoints.json").write_text(json.dumps({"people": [
+        {"person_id": [3], "pose_keypoints_2d": [0.0] * 75}]}))  # fmt: skip
+    out = tmp_path / "out"
+    code = jsmplx._cli.main(["fit", "--sequence", "--data-folder", str(tmp_path / "data"),
+                             "--output-folder", str(out), "--image-size", "64", "48", "-q",
+                             "--no-compile-cache"])  # fmt: skip
+    assert code == 3
+    summary = json.loads((out / "sequence_summary.json").read_text())
+    assert summary["frames"] == 2 and summary["tracks"] == []
+    problems = summary["problems"]
+    assert any("f_00000_keypoints.json" in p and "cannot read" in p for p in problems)
+    assert any("f_00001_keypoints.json" in p and "confidences zero" in p for p in problems)
+    assert all("\n" not in p for p in problems)

@@ -114,9 +114,9 @@ def make_sequence(
     """A synthetic video of ``persons`` (1 or 2) walking bodies (module docstring).
 
     Person 0 walks left to right; person 1, 30 % farther away, right to left, at up to 1 m/s,
-    so their paths cross at mid-sequence. ``occlusion`` frames around the middle (one person: around the
-    first third) the farthest person is not detected at all. ``drop_prob`` drops single
-    points, ``noise_px`` is the Gaussian noise of the detected points.
+    so their paths cross at mid-sequence. For ``occlusion`` frames around the middle (one
+    person: around the first third) the farthest person is not detected at all.
+    ``drop_prob`` drops single points, ``noise_px`` is the Gaussian noise of the points.
     """
     import jax
     import jax.numpy as jnp
