@@ -10,10 +10,12 @@ REFERENCE §6; no self-collision term) evaluated with the window's shared shape 
 zero confidences, so only the priors and ``E_T`` act there: the temporal terms fill them in.
 
 Solver (:func:`solve_windows`): the windows of all tracks overlap by ``W − stride`` frames and
-are solved together (``vmap``), warm-started from per-frame fits, through the same stages as
-the per-frame fit. After each stage but the last the shape of every track is set to the mean of
-its windows' shapes; the last stage keeps it fixed, so the track has exactly one ``β``. The
-frames are then blended across windows with triangular weights (:func:`blend_windows`).
+are solved in one compiled program (the frames of a window batched by ``vmap``, the windows
+of all tracks one after the other by ``lax.map``), warm-started from per-frame fits, through
+the same stages as the per-frame fit. After each stage but the last the shape of every track
+is set to the mean of its windows' shapes; the last stage keeps it fixed, so the track has
+exactly one ``β``. The frames are then blended across windows with triangular weights
+(:func:`blend_windows`).
 """
 
 from __future__ import annotations
