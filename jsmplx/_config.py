@@ -110,9 +110,9 @@ class FitConfig:
     # Video (``jsmplx fit --sequence``, jsmplx.sequence): temporal weights (λ, squared in the
     # objective) and the window solver; defaults chosen by benchmarks/sequence.py.
     temporal_joint_velocity: float = 0.0
-    temporal_joint_acceleration: float = 1000.0
-    temporal_pose_velocity: float = 30.0
-    temporal_transl_acceleration: float = 3000.0
+    temporal_joint_acceleration: float = 300.0
+    temporal_pose_velocity: float = 10.0
+    temporal_transl_acceleration: float = 300.0
     sequence_window: int = 16
     sequence_stride: int = 12
     sequence_init_iters: int = 30

@@ -38,13 +38,15 @@ class TemporalWeights(eqx.Module):
 
 def default_temporal_weights(
     joint_velocity: float = 0.0,
-    joint_acceleration: float = 1000.0,
-    pose_velocity: float = 30.0,
-    transl_acceleration: float = 3000.0,
+    joint_acceleration: float = 300.0,
+    pose_velocity: float = 10.0,
+    transl_acceleration: float = 300.0,
     dtype: Any = jnp.float32,
 ) -> TemporalWeights:
-    """Temporal weights; the defaults are the values chosen by ``benchmarks/sequence.py``
-    (lowest acceleration error at no worse PA-MPJPE, see ``benchmarks/RESULTS.md``)."""
+    """Temporal weights; the defaults are the values chosen by ``benchmarks/sequence.py
+    --sweep`` (benchmarks/RESULTS.md, "Video"): the best PA-MPJPE of the grid, 0.2 mm from the
+    per-frame fit, with a 12× lower acceleration error; larger weights lower the acceleration
+    error a little more and cost PA-MPJPE."""
     return TemporalWeights(
         joint_velocity=jnp.asarray(joint_velocity, dtype),
         joint_acceleration=jnp.asarray(joint_acceleration, dtype),
