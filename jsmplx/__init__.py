@@ -3,7 +3,8 @@
 The public API is stated here once; modules whose names start with ``_`` are private.
 Sub-modules with their own public API: :mod:`jsmplx.vposer`, :mod:`jsmplx.priors`,
 :mod:`jsmplx.collision`, :mod:`jsmplx.openpose`, :mod:`jsmplx.keypoints`,
-:mod:`jsmplx.synthetic`, :mod:`jsmplx.evaluate`. ``__all__`` lists every public name.
+:mod:`jsmplx.synthetic`, :mod:`jsmplx.evaluate`, :mod:`jsmplx.sequence`. ``__all__`` lists every
+public name.
 """
 
 from . import collision as collision
@@ -11,6 +12,7 @@ from . import evaluate as evaluate
 from . import keypoints as keypoints
 from . import openpose as openpose
 from . import priors as priors
+from . import sequence as sequence
 from . import vposer as vposer
 from ._camera import estimate_depth as estimate_depth
 from ._camera import project as project
@@ -104,6 +106,7 @@ __all__ = [
     "keypoints",
     "openpose",
     "priors",
+    "sequence",
     "synthetic",
     "vposer",
     "estimate_depth",

@@ -56,6 +56,13 @@ def _keypoint_formats() -> list[str]:
 
 def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
     """Flags shared by ``fit`` and ``demo``."""
+    p.add_argument(
+        "--sequence",
+        action="store_true",
+        help="the frames are a video: track persons, fit each track with temporal terms and "
+        "one shape, write animations/track_<id>.npz (AMASS SMPL-X layout); demo: a "
+        "synthetic video of two walking persons whose paths cross",
+    )
     g = p.add_argument_group("model and prior")
     g.add_argument(
         "--model-folder",
@@ -501,6 +508,10 @@ def _cmd_fit(args: argparse.Namespace, engine_factory: Any) -> int:
         _err(f"{args.config}: keypoint_format {opts.keypoint_format!r} is not one of "
              f"{', '.join(_keypoint_formats())}")  # fmt: skip
         return EXIT_USAGE
+    if args.sequence:
+        from .sequence._demo import fit_sequence_command
+
+        return fit_sequence_command(opts, cfg, quiet=args.quiet)
     summary = run_fit(opts, cfg, engine_factory, quiet=args.quiet)
     return summary.exit_code
 
@@ -520,6 +531,10 @@ def _cmd_demo(args: argparse.Namespace, engine_factory: Any, demo_writer: Any) -
     if args.frames < 1:
         _err("demo: --frames must be >= 1")
         return EXIT_USAGE
+    if args.sequence:
+        from .sequence._demo import demo_sequence_command
+
+        return demo_sequence_command(args, cfg)
     out = pathlib.Path(args.output_folder)
     data = out / "data"
     if args.overwrite or not (data / "keypoints").is_dir():
