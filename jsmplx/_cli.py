@@ -1,4 +1,5 @@
-"""The ``jsmplx`` command line: ``fit``, ``demo``, ``render``, ``evaluate``, ``vposer train``.
+"""The ``jsmplx`` command line: ``fit``, ``demo``, ``render``, ``evaluate``, ``vposer train``,
+``gender [train]``.
 
 Every multi-word flag has the dash spelling and the reference's underscore spelling
 (``--data-folder`` / ``--data_folder``); the reference's ``fit_smplx.yaml`` works as
@@ -372,6 +373,10 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
             description="Train a VPoser prior (provided by jsmplx.vposer._cli).",
         )
         t.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+    from .gender import _cli as gcli  # noqa: PLC0415 - argparse only; no JAX until it runs
+
+    gcli.add_parser(sub)
     return parser
 
 
@@ -670,5 +675,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _cmd_evaluate(args)
     if args.command == "vposer":
         return _cmd_vposer(args, parser)
+    if args.command == "gender":
+        return int(args.func(args))
     parser.error(f"unknown command {args.command}")
     return 2

@@ -493,8 +493,11 @@ def _render_person(
     image: np.ndarray | None,
     keypoints: np.ndarray | None,
     fitted_2d: np.ndarray | None,
+    gender: str = "neutral",
 ) -> tuple[np.ndarray, np.ndarray]:
-    from ._render import render_overlay, render_side_view
+    from ._render import GENDER_COLORS, MESH_COLOR, render_overlay, render_side_view
+
+    color = GENDER_COLORS.get(str(gender).lower(), MESH_COLOR)
 
     if image is not None and (image.shape[1], image.shape[0]) != tuple(size):
         image = None  # the image changed size since the scan; keep the fit's frame
@@ -507,8 +510,9 @@ def _render_person(
         size=size,
         keypoints=keypoints,
         fitted_2d=fitted_2d,
+        color=color,
     )
-    side = render_side_view(vertices_cam, faces, focal, center, size)
+    side = render_side_view(vertices_cam, faces, focal, center, size, color=color)
     return overlay, side
 
 
@@ -778,6 +782,7 @@ def _write_one(
                 image,
                 row.keypoints,
                 d.get("joints_2d"),
+                str(d.get("gender", "neutral")),
             )
             timing["render_s"] += time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -925,6 +930,7 @@ def run_render(
                 image,
                 npz.get("keypoints_2d"),
                 fitted,
+                str(npz.get("gender", "neutral")),
             )
             paths = person_paths(out, image_stem, person)
             with _defer_interrupt():

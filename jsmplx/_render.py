@@ -33,12 +33,17 @@ __all__ = [
     "render_side_view",
     "rotate_about_vertical",
     "MESH_COLOR",
+    "GENDER_COLORS",
     "DETECTED_COLOR",
     "FITTED_COLOR",
 ]
 
 MESH_COLOR = (0.62, 0.74, 0.93)
 """Base colour (RGB in [0, 1]) of the rendered body."""
+
+GENDER_COLORS = {"neutral": (0.78, 0.78, 0.78), "male": MESH_COLOR, "female": (0.95, 0.62, 0.72)}
+"""Body colour by the gender of the fitted model, as the supplementary's Figs. A.8 / A.14 tell
+gendered from neutral fits: grey neutral, blue male, pink female."""
 
 DETECTED_COLOR = (40, 220, 40)
 """Detected keypoints: filled green discs."""
@@ -307,13 +312,15 @@ def render_overlay(
     keypoints: np.ndarray | None = None,
     fitted_2d: np.ndarray | None = None,
     alpha: float = 0.8,
+    color: tuple[float, float, float] = MESH_COLOR,
 ) -> np.ndarray:
     """The shaded mesh blended over ``image``, keypoints drawn: ``(H, W, 3)`` uint8.
 
     ``vertices`` are in camera coordinates. ``image`` ``(H, W, 3)`` uint8 or ``None`` (then a
     mid-grey background of ``size`` ``(W, H)``). Where the mesh is visible the result is
     ``alpha·shaded + (1 − alpha)·image``. ``keypoints`` / ``fitted_2d`` are passed to
-    :func:`draw_keypoints` (only points with positive confidence are drawn).
+    :func:`draw_keypoints` (only points with positive confidence are drawn). ``color`` is the
+    body's base colour (see :data:`GENDER_COLORS`).
     """
     if image is None:
         if size is None:
@@ -321,7 +328,7 @@ def render_overlay(
         image = np.full((int(size[1]), int(size[0]), 3), 128, np.uint8)
     h, w = image.shape[:2]
     ras = rasterize(vertices, faces, focal, center, (w, h))
-    rgb = shade(ras, vertices, faces)
+    rgb = shade(ras, vertices, faces, color=color)
     base = image.astype(np.float64) / 255.0
     m = ras.mask[..., None]
     blended = np.where(m, alpha * rgb + (1.0 - alpha) * base, base)
@@ -347,12 +354,13 @@ def render_side_view(
     size: tuple[int, int],
     degrees: float = 90.0,
     background: tuple[int, int, int] = (255, 255, 255),
+    color: tuple[float, float, float] = MESH_COLOR,
 ) -> np.ndarray:
     """The mesh turned by ``degrees`` about the vertical axis through its centroid, seen by the
     same camera, on a plain background: ``(H, W, 3)`` uint8 of ``size`` ``(W, H)``."""
     v = rotate_about_vertical(vertices, degrees)
     ras = rasterize(v, faces, focal, center, size)
-    rgb = shade(ras, v, faces)
+    rgb = shade(ras, v, faces, color=color)
     bg = np.broadcast_to(np.asarray(background, np.float64) / 255.0, rgb.shape)
     out = np.where(ras.mask[..., None], rgb, bg)
     return np.clip(np.round(out * 255.0), 0, 255).astype(np.uint8)

@@ -18,12 +18,22 @@ import numpy as np
 
 from . import _face, _mesh, _rig, _shape
 from ._sdf import body_sdf
-from ._spec import FLOOR_Y, JOINT_NAMES, PARENTS, SHAPE_TRAITS, BodySpec, build_design
+from ._spec import (
+    FLOOR_Y,
+    GENDER_SPECS,
+    JOINT_NAMES,
+    PARENTS,
+    SHAPE_TRAITS,
+    BodySpec,
+    build_design,
+)
 
 __all__ = [
     "GENERATOR_VERSION",
+    "GENDER_VERSION",
     "cache_dir",
     "generate_arrays",
+    "gendered_arrays",
     "layout_arrays",
     "model_path",
     "trait_betas",
@@ -32,6 +42,9 @@ __all__ = [
 
 #: Bump whenever the generated arrays change; cached files with another version are remade.
 GENERATOR_VERSION = "2"
+#: Version of the male / female bodies derived from the neutral one (``gendered_arrays``);
+#: their files store ``f"{GENERATOR_VERSION}.g{GENDER_VERSION}"``.
+GENDER_VERSION = "1"
 
 #: Official SMPL-X face count; the decimation aims at it so timings transfer.
 TARGET_FACES = 20908
@@ -117,6 +130,40 @@ def generate_arrays(spec: BodySpec | None = None) -> dict[str, np.ndarray]:
     return out
 
 
+def gendered_arrays(neutral: dict[str, np.ndarray], gender: str) -> dict[str, np.ndarray]:
+    """The SMPL-X arrays of the male or female body, with the topology of ``neutral``.
+
+    The neutral rest surface is carried to the design of ``GENDER_SPECS[gender]`` by the
+    weight-blended bone similarities of ``_shape.carry`` (the mechanism of the shape traits),
+    so faces, skinning weights, landmarks, the contour table and the vertex joints are shared.
+    The joint regressor is refitted to the gendered skeleton, the shape directions are the PCA of
+    the traits moved about the gendered mean (directions of its own), and the hand PCA is that of
+    the gendered hand; the expression fields are kept. Deterministic; a few seconds.
+    """
+    spec = GENDER_SPECS[gender]
+    d0, d1 = build_design(GENDER_SPECS["neutral"]), build_design(spec)
+    w = neutral["weights"]
+    v = _shape.carry(d0, d1, neutral["v_template"], w)
+    shape, _, trait_u = _shape.shape_directions(spec, v, w)
+    expr = neutral["shapedirs"][:, :, len(SHAPE_TRAITS) :]
+    out = dict(neutral)
+    out.update(
+        v_template=v,
+        shapedirs=np.concatenate([shape, expr], axis=2),
+        J_regressor=_rig.joint_regressor(v, d1.joints),
+        shape_trait_to_betas=trait_u,
+        smpl_hand_joints=np.stack([d1.points["left_hand"], d1.points["right_hand"]]),
+        generator_version=np.array(_version(gender)),
+        **_shape.hand_pca(d1),
+    )
+    out.pop("generation_stats", None)
+    return out
+
+
+def _version(gender: str) -> str:
+    return GENERATOR_VERSION if gender == "neutral" else f"{GENERATOR_VERSION}.g{GENDER_VERSION}"
+
+
 def _merge_weights(w: np.ndarray, groups: list[list[int]]) -> np.ndarray:
     return np.stack([w[:, g].sum(1) for g in groups], 1)
 
@@ -183,10 +230,10 @@ def _path(layout: str, gender: str) -> pathlib.Path:
     return cache_dir() / layout / f"{_FILES[layout]}_{gender.upper()}.npz"
 
 
-def _current(path: pathlib.Path) -> bool:
+def _current(path: pathlib.Path, version: str = GENERATOR_VERSION) -> bool:
     try:
         with np.load(path, allow_pickle=False) as data:
-            return str(data["generator_version"]) == GENERATOR_VERSION
+            return str(data["generator_version"]) == version
     except (OSError, KeyError, ValueError, EOFError):
         return False
 
@@ -216,18 +263,28 @@ def write_models(body: dict[str, np.ndarray], gender: str = "neutral") -> dict[s
 def model_path(layout: str = "smplx", gender: str = "neutral") -> pathlib.Path:
     """Path of the procedural body's model file in ``layout``, generating it on first use.
 
-    ``layout`` is "smplx" (``SMPLX_NEUTRAL.npz``), "smplh" or "smpl"; the file loads with
-    ``jsmplx.load_model`` like an official one. Only the neutral body exists: the stand-in is a
-    single designed adult, not a statistical model with sexes. Files are regenerated when their
-    stored generator version is not :data:`GENERATOR_VERSION`.
+    ``layout`` is "smplx" (``SMPLX_NEUTRAL.npz``), "smplh" or "smpl"; ``gender`` "neutral",
+    "male" or "female" (``SMPLX_MALE.npz`` ...: the same mesh topology, carried to the designed
+    mean bodies of ``GENDER_SPECS``, see :func:`gendered_arrays`). All files of one layout sit
+    in one folder, so that folder serves as a ``--model-folder``. The files load with
+    ``jsmplx.load_model`` like official ones. They are regenerated when their stored generator
+    version is not the current one (:data:`GENERATOR_VERSION`, plus :data:`GENDER_VERSION`
+    for the gendered bodies).
     """
     if layout not in _FILES:
         raise ValueError(f"unknown layout {layout!r}; use 'smplx', 'smplh' or 'smpl'")
-    if gender.lower() != "neutral":
-        raise ValueError(f"the procedural body is neutral only (got gender={gender!r})")
-    path = _path(layout, gender)
-    if not _current(path):
-        write_models(generate_arrays(), gender)
+    g = gender.lower()
+    if g not in GENDER_SPECS:
+        raise ValueError(f"unknown gender {gender!r}; use 'neutral', 'male' or 'female'")
+    path = _path(layout, g)
+    if _current(path, _version(g)):
+        return path
+    if g == "neutral":
+        write_models(generate_arrays(), g)
+        return path
+    with np.load(model_path("smplx", "neutral"), allow_pickle=False) as data:
+        neutral = {k: data[k] for k in data.files}
+    write_models(gendered_arrays(neutral, g), g)
     return path
 
 

@@ -14,7 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BodySpec", "Design", "build_design", "JOINT_NAMES", "PARENTS", "SHAPE_TRAITS"]
+__all__ = [
+    "BodySpec", "Design", "build_design", "JOINT_NAMES", "PARENTS", "SHAPE_TRAITS", "GENDER_SPECS",
+]  # fmt: skip
 
 JOINT_NAMES: tuple[str, ...] = (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
@@ -270,3 +272,24 @@ def build_design(spec: BodySpec | None = None) -> Design:
 def perturbed(spec: BodySpec, field: str, delta: float) -> BodySpec:
     """``spec`` with one named field moved by ``delta``."""
     return dataclasses.replace(spec, **{field: getattr(spec, field) + delta})
+
+
+#: Mean bodies of the gendered procedural models (SMPLX_MALE / SMPLX_FEMALE). The differences
+#: are the usual sex differences of adult anthropometry, as proportions of the 1.70 m frame
+#: (``stature`` then scales the whole body): the male body is taller, with broader shoulders,
+#: narrower hips, a deeper chest, longer arms and a larger girth; the female body is shorter,
+#: with narrow shoulders, wide hips, a fuller chest front and slightly longer legs relative to
+#: the trunk. Values are designed, not estimated from a population.
+GENDER_SPECS: dict[str, BodySpec] = {
+    "neutral": BodySpec(),
+    "male": BodySpec(
+        stature=1.78, leg_length=0.855, torso_length=0.53, shoulder_width=0.395,
+        hip_width=0.158, arm_length=0.525, girth=1.06, chest_depth=1.10, belly=0.95,
+        head_size=1.01,
+    ),
+    "female": BodySpec(
+        stature=1.63, leg_length=0.87, torso_length=0.50, shoulder_width=0.318,
+        hip_width=0.188, arm_length=0.485, girth=0.94, chest_depth=1.14, belly=1.0,
+        head_size=0.98,
+    ),
+}  # fmt: skip

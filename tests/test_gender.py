@@ -1,0 +1,319 @@
+"""Gender classifier (supplementary §9): network vs numpy and torch, reader, crops, training,
+labelling a data folder, and a fit that uses the gendered model."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jsmplx import gender
+
+DATA = pathlib.Path(__file__).parent / "data"
+FIXTURE = DATA / "resnet18_w2.pth"  # made by benchmarks/make_gender_fixture.py with torch 2.13
+REF = DATA / "resnet18_w2_ref.npz"
+
+
+# ---------------------------------------------------------------------------------------------
+# an explicit numpy ResNet-18
+
+
+def _np_conv(x: np.ndarray, w: np.ndarray, stride: int, pad: int) -> np.ndarray:
+    """NHWC convolution by the definition: a sum over kernel taps of shifted slices."""
+    b, h, wd, _ = x.shape
+    cout, cin, kh, kw = w.shape
+    xp = np.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    ho, wo = (h + 2 * pad - kh) // stride + 1, (wd + 2 * pad - kw) // stride + 1
+    out = np.zeros((b, ho, wo, cout))
+    for i in range(kh):
+        for j in range(kw):
+            patch = xp[:, i : i + stride * ho : stride, j : j + stride * wo : stride, :]
+            out += patch @ w[:, :, i, j].T
+    return out
+
+
+def _np_bn(x: np.ndarray, sd: dict, p: str, train: bool = False) -> np.ndarray:
+    if train:
+        mean, var = x.mean((0, 1, 2)), x.var((0, 1, 2))
+    else:
+        mean, var = sd[f"{p}.running_mean"], sd[f"{p}.running_var"]
+    return (x - mean) / np.sqrt(var + 1e-5) * sd[f"{p}.weight"] + sd[f"{p}.bias"]
+
+
+def _np_maxpool(x: np.ndarray) -> np.ndarray:
+    b, h, w, c = x.shape
+    xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-np.inf)
+    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    out = np.full((b, ho, wo, c), -np.inf)
+    for i in range(3):
+        for j in range(3):
+            out = np.maximum(out, xp[:, i : i + 2 * ho : 2, j : j + 2 * wo : 2, :])
+    return out
+
+
+def _np_resnet(sd: dict, x: np.ndarray, train: bool = False) -> np.ndarray:
+    relu = lambda a: np.maximum(a, 0.0)  # noqa: E731
+    h = _np_maxpool(relu(_np_bn(_np_conv(x, sd["conv1.weight"], 2, 3), sd, "bn1", train)))
+    for i in range(1, 5):
+        for j in range(2):
+            p = f"layer{i}.{j}"
+            s = 2 if (i > 1 and j == 0) else 1
+            y = relu(_np_bn(_np_conv(h, sd[f"{p}.conv1.weight"], s, 1), sd, f"{p}.bn1", train))
+            y = _np_bn(_np_conv(y, sd[f"{p}.conv2.weight"], 1, 1), sd, f"{p}.bn2", train)
+            if f"{p}.downsample.0.weight" in sd:
+                h = _np_bn(_np_conv(h, sd[f"{p}.downsample.0.weight"], s, 0), sd,
+                           f"{p}.downsample.1", train)  # fmt: skip
+            h = relu(y + h)
+    return h.mean((1, 2)) @ sd["fc.weight"].T + sd["fc.bias"]
+
+
+@pytest.fixture(scope="module")
+def fixture_sd() -> dict:
+    raw = gender.read_torchvision_state_dict(FIXTURE)
+    return {k: np.asarray(v, np.float64) for k, v in raw.items()}
+
+
+@pytest.fixture(scope="module")
+def ref() -> dict:
+    with np.load(REF) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_torchvision_reader_reads_the_torch_file(fixture_sd) -> None:
+    """The torch-written zip (torch.save of a resnet18-layout state dict, 1000-way fc)."""
+    raw = gender.read_torchvision_state_dict(FIXTURE)
+    assert "torch" not in sys.modules
+    assert raw["layer3.0.downsample.0.weight"].shape == (8, 4, 1, 1)
+    assert raw["bn1.num_batches_tracked"].dtype == np.int64
+    assert int(raw["bn1.num_batches_tracked"]) == 7
+    assert raw["fc.weight"].shape == (1000, 16) and raw["conv1.weight"].dtype == np.float32
+    assert "layer1.0.downsample.0.weight" not in raw  # stage 1 keeps its shortcut
+    params = gender.from_state_dict(raw)
+    assert params.width == 2 and params.layers[1][0].down_conv is not None
+    # a 2-way head replaces ImageNet's; load() refuses the 1000-way file with a clear error
+    head = gender.load_imagenet(FIXTURE, jax.random.PRNGKey(3))
+    assert head.fc.weight.shape == (2, 16)
+    np.testing.assert_array_equal(np.asarray(head.conv1.weight), raw["conv1.weight"])
+    with pytest.raises(ValueError, match=r"resnet18_w2.pth: head has 1000 outputs"):
+        gender.load(FIXTURE)
+    bad = dict(raw)
+    bad.pop("layer2.1.bn2.running_var")
+    with pytest.raises(ValueError, match=r"x.pth: not a ResNet-18 state dict \(no 'layer2.1.bn2"):
+        gender.from_state_dict(bad, source="x.pth")
+
+
+def test_network_matches_numpy_and_torch(fixture_sd, ref) -> None:
+    """Eval and train mode against the explicit numpy pass and torch's own outputs."""
+    params = gender.from_state_dict(fixture_sd, dtype=jnp.float64)
+    x = ref["input_nhwc"].astype(np.float64)
+    z = np.asarray(jax.jit(gender.logits)(params, jnp.asarray(x)))
+    np.testing.assert_allclose(z, _np_resnet(fixture_sd, x), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(z, ref["eval_logits"], rtol=1e-4, atol=1e-4)  # torch float32
+    zt, upd = jax.jit(gender.logits_train)(params, jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(zt), _np_resnet(fixture_sd, x, train=True), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(zt), ref["train_logits"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(upd.bn1.running_mean), ref["bn1_running_mean"],
+                               rtol=1e-5, atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(upd.bn1.running_var), ref["bn1_running_var"],
+                               rtol=1e-5, atol=1e-6)  # fmt: skip
+    p = np.asarray(jax.jit(gender.probabilities)(params, jnp.asarray(x)))
+    np.testing.assert_allclose(p, np.exp(z) / np.exp(z).sum(1, keepdims=True), rtol=1e-12)
+
+
+def test_jit_vmap_grad_and_round_trip(fixture_sd, tmp_path) -> None:
+    params = gender.replace_head(gender.from_state_dict(fixture_sd, dtype=jnp.float64),
+                                 jax.random.PRNGKey(1))  # fmt: skip
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 32, 32, 3)))
+    z = _np_resnet(gender.to_state_dict(params), np.asarray(x))
+    np.testing.assert_allclose(jax.jit(gender.logits)(params, x), z, atol=1e-10)
+    per = jax.jit(jax.vmap(lambda im: gender.logits(params, im[None])[0]))(x)
+    np.testing.assert_allclose(per, z, atol=1e-10)
+    # gradient of the §9.2 loss with respect to the head bias, against central differences
+    y = jnp.array([0, 1])
+
+    @jax.jit
+    def loss(b: jnp.ndarray) -> jnp.ndarray:
+        p = gender.ResNetParams(params.conv1, params.bn1, params.layers,
+                                type(params.fc)(params.fc.weight, b))  # fmt: skip
+        return gender.classifier_loss(p, x, y, 1e-3)[0]
+
+    g = jax.jit(jax.grad(loss))(params.fc.bias)
+    e = 1e-6
+    fd = [(loss(params.fc.bias.at[k].add(e)) - loss(params.fc.bias.at[k].add(-e))) / (2 * e)
+          for k in range(2)]  # fmt: skip
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-9)
+    path = tmp_path / "c.npz"
+    gender.save(path, params, note="x")
+    back = gender.load(path, dtype=jnp.float64)
+    np.testing.assert_allclose(jax.jit(gender.logits)(back, x), z, rtol=1e-5, atol=1e-6)  # f32
+
+
+# ---------------------------------------------------------------------------------------------
+# crops (§9.1)
+
+
+def _body(x0: float = 100.0, y0: float = 50.0, h: float = 300.0) -> np.ndarray:
+    """A standing BODY_25 skeleton whose joints span ``h`` pixels from (x0, y0)."""
+    rng = np.random.default_rng(0)
+    kp = np.zeros((25, 3))
+    kp[:, 0] = x0 + rng.uniform(0, 0.4 * h, 25)
+    kp[:, 1] = y0 + rng.uniform(0, h, 25)
+    kp[0, 1], kp[11, 1] = y0, y0 + h  # nose at the top, right ankle at the bottom
+    kp[:, 2] = 0.8
+    return kp
+
+
+def test_crop_criteria() -> None:
+    kp = _body()
+    box = gender.crop_box(kp, margin=0.1)
+    assert box.ok
+    assert box.side == pytest.approx(300 * 1.2)
+    cx = 0.5 * (kp[:, 0].min() + kp[:, 0].max())
+    assert box.x0 + box.side / 2 == pytest.approx(cx) and box.y0 == pytest.approx(50 - 30)
+    for part, ids in gender.PART_GROUPS.items():
+        k = kp.copy()
+        k[list(ids), 2] = 0.2  # below the confidence threshold
+        b = gender.crop_box(k)
+        assert not b.ok and b.reason == f"no confident {part} joint"
+        k[ids[-1], 2] = 0.5  # one confident joint is enough
+        assert gender.crop_box(k).ok
+    small = gender.crop_box(_body(h=150.0), margin=0.15)  # 150·1.3 = 195 px < 200
+    assert not small.ok and "smaller than 200 px" in small.reason
+    assert gender.crop_box(_body(h=160.0), margin=0.15).ok  # 208 px
+    kp_far = kp.copy()
+    kp_far[5] = (2000.0, 2000.0, 0.1)  # an unconfident outlier does not grow the box
+    assert gender.crop_box(kp_far, margin=0.1).side == pytest.approx(box.side)
+
+
+def test_extract_crop_is_the_box() -> None:
+    img = np.random.default_rng(1).integers(0, 255, (300, 260, 3), dtype=np.uint8)
+    box = gender.CropBox(40.0, 100.0, 224.0)  # exactly 224 px: no resampling
+    out = gender.extract_crop(img, box)
+    assert out.shape == (224, 224, 3)
+    np.testing.assert_array_equal(out[:200, :220], img[100:300, 40:260])
+    assert not out[200:].any() and not out[:, 220:].any()  # outside the image: black
+
+
+def test_gender_label_threshold() -> None:
+    assert gender.gender_label([0.95, 0.05]) == ("male", 0.95)
+    assert gender.gender_label([0.08, 0.92]) == ("female", 0.92)
+    assert gender.gender_label([0.85, 0.15]) == ("neutral", 0.85)
+    assert gender.gender_label([0.85, 0.15], threshold=0.8)[0] == "male"
+
+
+# ---------------------------------------------------------------------------------------------
+# training (§9.2)
+
+
+def test_training_schedule_learns_and_freezes() -> None:
+    """Separable toy crops (a bright vs a dark square): head stage leaves the backbone alone,
+    the whole-network stage moves it, the held-out accuracy ends at 1."""
+    rng = np.random.default_rng(0)
+    n = 48
+    y = np.arange(n) % 2
+    x = rng.integers(0, 60, (n, 16, 16, 3)).astype(np.uint8)
+    x[y == 0, 4:12, 4:12] = 230
+    cfg = gender.TrainConfig(width=2, scratch_epochs=0, epochs_per_lr=1, head_lrs=(5e-2, 1e-2),
+                             full_lrs=(1e-3,), batch_size=8, val_fraction=0.25, seed=0)  # fmt: skip
+    init = gender.init(jax.random.PRNGKey(0), 2)
+    res = gender.train(x, y, cfg, init_params=init)
+    stages = [h["stage"] for h in res.history]
+    assert stages == ["head", "head", "full"]
+    assert [h["lr"] for h in res.history] == [5e-2, 1e-2, 1e-3]
+    assert res.best_val_accuracy == 1.0
+    assert res.history[-1]["val_loss"] < 0.5  # measured 0.18 (ln 2 = 0.69 at chance)
+
+
+# ---------------------------------------------------------------------------------------------
+# labelling a data folder, then fitting with the gendered model
+
+
+def test_cli_train_on_a_crop_folder(tmp_path) -> None:
+    from jsmplx._cli import main
+
+    rng = np.random.default_rng(2)
+    from PIL import Image
+
+    for k, name in enumerate(gender.CLASSES):
+        (tmp_path / "d" / name).mkdir(parents=True)
+        for i in range(4):
+            im = rng.integers(0, 255, (210, 240, 3), dtype=np.uint8)
+            Image.fromarray(im // (k + 1)).save(tmp_path / "d" / name / f"{i}.png")
+    Image.fromarray(np.zeros((150, 300, 3), np.uint8)).save(tmp_path / "d" / "male" / "tiny.png")
+    out = tmp_path / "c.npz"
+    code = main(["gender", "train", "--data", str(tmp_path / "d"), "--out", str(out),
+                 "--width", "2", "--epochs-per-lr", "1", "--batch-size", "4",
+                 "--val-fraction", "0.25", "--input-size", "32"])  # fmt: skip
+    assert code == 0 and out.is_file()
+    assert gender.load(out).width == 2
+    x, y, skipped = gender.load_crop_folder(tmp_path / "d")
+    assert x.shape == (8, 224, 224, 3) and y.tolist() == [0] * 4 + [1] * 4
+    assert len(skipped) == 1 and "tiny.png: 300x150 is smaller than 200x200" in skipped[0]
+
+
+@pytest.fixture(scope="module")
+def labelled_folder(tmp_path_factory) -> pathlib.Path:
+    """Two frames of the male body, one of the female, in the data-folder layout."""
+    from jsmplx import synthetic
+
+    root = tmp_path_factory.mktemp("gdata")
+    for g, n, seed in (("male", 2, 0), ("female", 1, 1)):
+        frames = synthetic.make_frames(n, seed=seed, image_size=(256, 256), fill=(0.85, 0.9),
+                                       yaw_deg=20.0, focal_length=3000.0, prefix=f"{g}_",
+                                       model_file=synthetic.model_path(gender=g))  # fmt: skip
+        synthetic.write_frames(frames, root)
+    return root
+
+
+def test_label_folder_writes_gender_pd(labelled_folder, tmp_path) -> None:
+    import shutil
+
+    d = tmp_path / "d"
+    shutil.copytree(labelled_folder, d)
+    kp = d / "keypoints"
+    legless = json.loads((kp / "female_00000_keypoints.json").read_text())
+    person = legless["people"][0]
+    pose = np.asarray(person["pose_keypoints_2d"]).reshape(25, 3)
+    pose[[10, 11, 22, 23, 24]] = 0.0  # no right leg: fails §9.1
+    second = dict(person, pose_keypoints_2d=pose.ravel().tolist())
+    legless["people"].append(second)
+    (kp / "female_00000_keypoints.json").write_text(json.dumps(legless))
+    (kp / "broken_keypoints.json").write_text("{not json")
+    (kp / "noimage_keypoints.json").write_text(json.dumps({"people": []}))
+    logs: list[str] = []
+    counts = gender.label_folder(d, log=logs.append)
+    assert counts["files"] == 3 and counts["persons"] == 4 and counts["not_classified"] == 1
+    assert any("broken_keypoints.json: not an OpenPose keypoint file" in m for m in logs)
+    assert any("noimage_keypoints.json: no image" in m for m in logs)
+    assert (kp / "broken_keypoints.json").read_text() == "{not json"
+    out = json.loads((kp / "female_00000_keypoints.json").read_text())
+    first, second = out["people"]
+    assert second["gender_pd"] == "neutral" and second["gender_pd_conf"] is None
+    assert first["pose_keypoints_2d"] == person["pose_keypoints_2d"]  # other fields kept
+    for f in sorted(kp.glob("*_00*_keypoints.json")):
+        for p in json.loads(f.read_text())["people"][:1]:
+            label, conf = p["gender_pd"], p["gender_pd_conf"]
+            assert 0.5 <= conf <= 1.0
+            assert label == ("neutral" if conf < 0.9 else f.name.split("_")[0])
+
+
+def test_cli_gender_float32_subprocess(labelled_folder, tmp_path) -> None:
+    """``python -m jsmplx gender`` as users run it (float32, no x64), threshold 0.5 so every
+    classified person gets a label; the demo classifier gets these renders right."""
+    import shutil
+
+    d = tmp_path / "d"
+    shutil.copytree(labelled_folder, d)
+    env = dict(os.environ, JAX_ENABLE_X64="0", PYTHONPATH=str(pathlib.Path(__file__).parents[1]))
+    r = subprocess.run([sys.executable, "-m", "jsmplx", "gender", "--data-folder", str(d),
+                        "--threshold", "0.5"], capture_output=True, text=True, env=env,
+                       timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "3 persons in 3 files: 2 male, 1 female, 0 neutral" in r.stdout
