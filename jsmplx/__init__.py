@@ -3,10 +3,11 @@
 The public API is stated here once; modules whose names start with ``_`` are private.
 Sub-modules with their own public API: :mod:`jsmplx.vposer`, :mod:`jsmplx.priors`,
 :mod:`jsmplx.collision`, :mod:`jsmplx.openpose`, :mod:`jsmplx.synthetic`,
-:mod:`jsmplx.evaluate`.
+:mod:`jsmplx.evaluate`, :mod:`jsmplx.gender`.
 """
 
 from . import collision as collision
+from . import gender as gender
 from . import openpose as openpose
 from . import priors as priors
 from . import vposer as vposer

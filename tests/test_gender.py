@@ -212,50 +212,53 @@ def test_gender_label_threshold() -> None:
 # training (§9.2)
 
 
-def test_training_schedule_learns_and_freezes() -> None:
-    """Separable toy crops (a bright vs a dark square): head stage leaves the backbone alone,
-    the whole-network stage moves it, the held-out accuracy ends at 1."""
-    rng = np.random.default_rng(0)
-    n = 48
+def _toy(n: int, rng: np.random.Generator, side: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Separable toy crops: class 0 has a bright square in the middle, class 1 none."""
     y = np.arange(n) % 2
-    x = rng.integers(0, 60, (n, 16, 16, 3)).astype(np.uint8)
-    x[y == 0, 4:12, 4:12] = 230
+    x = rng.integers(0, 60, (n, side, side, 3)).astype(np.uint8)
+    q = side // 4
+    x[y == 0, q : 3 * q, q : 3 * q] = 230
+    return x, y
+
+
+def test_training_schedule_learns() -> None:
+    """The head stages then the whole-network stage, at the configured rates; the held-out
+    accuracy reaches 1 on separable crops."""
+    x, y = _toy(48, np.random.default_rng(0))
     cfg = gender.TrainConfig(width=2, scratch_epochs=0, epochs_per_lr=1, head_lrs=(5e-2, 1e-2),
                              full_lrs=(1e-3,), batch_size=8, val_fraction=0.25, seed=0)  # fmt: skip
     init = gender.init(jax.random.PRNGKey(0), 2)
     res = gender.train(x, y, cfg, init_params=init)
-    stages = [h["stage"] for h in res.history]
-    assert stages == ["head", "head", "full"]
+    assert [h["stage"] for h in res.history] == ["head", "head", "full"]
     assert [h["lr"] for h in res.history] == [5e-2, 1e-2, 1e-3]
     assert res.best_val_accuracy == 1.0
-    assert res.history[-1]["val_loss"] < 0.5  # measured 0.18 (ln 2 = 0.69 at chance)
+    assert res.history[-1]["val_loss"] < 0.5  # ln 2 = 0.69 at chance
+    # the head stages leave the backbone as it was; the whole-network stage moves it
+    w0 = np.asarray(init.layers[0][0].conv1.weight)
+    assert not np.allclose(np.asarray(res.params.layers[0][0].conv1.weight), w0)
 
 
-# ---------------------------------------------------------------------------------------------
-# labelling a data folder, then fitting with the gendered model
-
-
-def test_cli_train_on_a_crop_folder(tmp_path) -> None:
-    from jsmplx._cli import main
-
-    rng = np.random.default_rng(2)
+def test_cli_train_on_a_crop_folder(tmp_path, capsys) -> None:
     from PIL import Image
 
+    from jsmplx._cli import main
+
+    x, y = _toy(16, np.random.default_rng(2), side=208)
     for k, name in enumerate(gender.CLASSES):
         (tmp_path / "d" / name).mkdir(parents=True)
-        for i in range(4):
-            im = rng.integers(0, 255, (210, 240, 3), dtype=np.uint8)
-            Image.fromarray(im // (k + 1)).save(tmp_path / "d" / name / f"{i}.png")
+    for i, (im, k) in enumerate(zip(x, y, strict=True)):
+        Image.fromarray(im).save(tmp_path / "d" / gender.CLASSES[k] / f"{i}.png")
     Image.fromarray(np.zeros((150, 300, 3), np.uint8)).save(tmp_path / "d" / "male" / "tiny.png")
     out = tmp_path / "c.npz"
     code = main(["gender", "train", "--data", str(tmp_path / "d"), "--out", str(out),
-                 "--width", "2", "--epochs-per-lr", "1", "--batch-size", "4",
-                 "--val-fraction", "0.25", "--input-size", "32"])  # fmt: skip
+                 "--width", "2", "--epochs-per-lr", "1", "--batch-size", "8",
+                 "--val-fraction", "0.25", "--input-size", "16"])  # fmt: skip
+    text = capsys.readouterr()
     assert code == 0 and out.is_file()
+    assert "16 crops (8 male, 8 female), 1 skipped" in text.out
+    assert "tiny.png: 300x150 is smaller than 200x200 px" in text.err
+    assert "epoch 0 (head, lr 0.001)" in text.out and "epoch 7 (full, lr 1e-07)" in text.out
     assert gender.load(out).width == 2
-    x, y, skipped = gender.load_crop_folder(tmp_path / "d")
-    assert x.shape == (8, 224, 224, 3) and y.tolist() == [0] * 4 + [1] * 4
-    assert len(skipped) == 1 and "tiny.png: 300x150 is smaller than 200x200" in skipped[0]
 
 
 @pytest.fixture(scope="module")
@@ -317,3 +320,52 @@ def test_cli_gender_float32_subprocess(labelled_folder, tmp_path) -> None:
                        timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "3 persons in 3 files: 2 male, 1 female, 0 neutral" in r.stdout
+
+
+def _compact_model_folder(folder: pathlib.Path) -> None:
+    """SMPLX_{NEUTRAL,MALE,FEMALE}.npz from the compact golden model, each with its own
+    template (scaled 1.0 / 1.1 / 0.9) so that the model a fit used can be told apart."""
+    golden = pathlib.Path(__file__).parent / "golden"
+    ids = json.loads((golden / "smplx_cases.json").read_text())["vertex_ids"]
+    with np.load(golden / "model.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    folder.mkdir()
+    for g, s in (("NEUTRAL", 1.0), ("MALE", 1.1), ("FEMALE", 0.9)):
+        a = dict(arrays, v_template=arrays["v_template"] * s, vertex_joint_ids=np.asarray(ids))
+        np.savez(folder / f"SMPLX_{g}.npz", **a)
+
+
+def test_fit_uses_the_labelled_gender(labelled_folder, tmp_path) -> None:
+    """gender → fit end to end: label_folder writes gender_pd; ``fit --gender-label pd`` loads
+    SMPLX_<GENDER> from the model folder for each person and tints its overlay by gender."""
+    import pickle
+    import shutil
+
+    from PIL import Image
+
+    from jsmplx._cli import main
+
+    d = tmp_path / "d"
+    d.mkdir()
+    for sub in ("images", "keypoints"):
+        (d / sub).mkdir()
+        for f in (labelled_folder / sub).glob("male_*"):
+            shutil.copy(f, d / sub / f.name)
+    gender.label_folder(d, threshold=0.5, log=None)
+    models = tmp_path / "models"
+    _compact_model_folder(models)
+    out = tmp_path / "out"
+    code = main(["fit", "--data-folder", str(d), "--output-folder", str(out), "--model-folder",
+                 str(models), "--gender-label", "pd", "--maxiters", "2", "--no-collision",
+                 "--batch-size", "2", "--no-progress", "--no-compile-cache"])  # fmt: skip
+    assert code == 0
+    tint = {"male": lambda c: c[2] > c[0] + 20, "female": lambda c: c[0] > c[2] + 20}
+    for f in sorted((d / "keypoints").glob("*_keypoints.json")):
+        label = json.loads(f.read_text())["people"][0]["gender_pd"]
+        stem = f.name[: -len("_keypoints.json")]
+        with open(out / "results" / stem / "000.pkl", "rb") as fh:
+            res = pickle.load(fh)
+        assert res["gender"] == label
+        side = np.asarray(Image.open(out / "images" / stem / "000" / "side.png"), float)
+        body = side[(side < 250).any(-1)]
+        assert tint[label](body.mean(0))

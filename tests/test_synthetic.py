@@ -70,8 +70,8 @@ def test_stale_version_is_not_current(cache, tmp_path):
     stale = tmp_path / "SMPLX_NEUTRAL.npz"
     _build._write_atomic(stale, arrays)
     assert not _build._current(stale) and _build._current(synthetic.model_path())
-    with pytest.raises(ValueError):
-        synthetic.model_path(gender="female")
+    with pytest.raises(ValueError, match="unknown gender 'other'"):
+        synthetic.model_path(gender="other")
 
 
 def test_loads_and_runs_forward(cache, raw):
@@ -259,3 +259,69 @@ def test_frames_noise_drop_occlusion(cache):
         [np.array(fr.keypoints["people"][0]["hand_left_keypoints_2d"])[2::3] for fr in frames]
     )
     assert 0.05 < (allc == 0).mean() < 0.9
+
+
+@pytest.fixture(scope="session")
+def gendered(cache) -> dict[str, dict[str, np.ndarray]]:
+    out = {}
+    for g in ("male", "female"):
+        with np.load(synthetic.model_path(gender=g), allow_pickle=False) as data:
+            out[g] = {k: data[k] for k in data.files}
+    return out
+
+
+def _measure(model_file: pathlib.Path) -> dict[str, float]:
+    model = jsmplx.load_model(model_file, dtype=jnp.float64)
+    out = jsmplx.forward(model, jsmplx.SMPLXParams())
+    v, j = np.asarray(out.vertices), np.asarray(out.joints)
+    return {
+        "height": float(np.ptp(v[:, 1])),
+        "shoulders": float(np.linalg.norm(j[J["left_shoulder"]] - j[J["right_shoulder"]])),
+        "hips": float(np.linalg.norm(j[J["left_hip"]] - j[J["right_hip"]])),
+        "arm": float(np.linalg.norm(j[J["left_wrist"]] - j[J["left_shoulder"]])),
+        "chest_depth": float(np.ptp(v[np.abs(v[:, 1] - j[J["spine3"], 1]) < 0.02, 2])),
+    }
+
+
+def test_gendered_bodies_share_topology_and_differ_in_shape(cache, raw, gendered):
+    """SMPLX_MALE / SMPLX_FEMALE: the neutral mesh carried to the gendered designs."""
+    for g, arr in gendered.items():
+        np.testing.assert_array_equal(arr["f"], raw["f"])
+        np.testing.assert_array_equal(arr["weights"], raw["weights"])
+        np.testing.assert_array_equal(arr["vertex_joint_ids"], raw["vertex_joint_ids"])
+        assert arr["shapedirs"].shape == raw["shapedirs"].shape
+        assert str(arr["generator_version"]) != str(raw["generator_version"])  # own version
+        # shape directions of their own (not the neutral ones), still orthogonal
+        b = arr["shapedirs"][:, :, :10].reshape(-1, 10)
+        gram = b.T @ b
+        assert np.abs(gram - np.diag(np.diag(gram))).max() < 1e-9 * np.diag(gram).max()
+        assert not np.allclose(b, raw["shapedirs"][:, :, :10].reshape(-1, 10), atol=1e-4)
+        # the regressor reproduces the gendered skeleton (refitted, not the neutral one)
+        d = build_design(synthetic.GENDER_SPECS[g])
+        err = np.abs(arr["J_regressor"] @ arr["v_template"] - d.joints).max()
+        assert err < 1e-4
+        mesh = trimesh.Trimesh(arr["v_template"], arr["f"].astype(np.int64), process=False)
+        assert mesh.is_watertight and mesh.volume > 0.04
+        for layout in ("smplh", "smpl"):  # all three layouts, in the folders of the neutral
+            p = synthetic.model_path(layout, g)
+            assert p.parent == synthetic.model_path(layout).parent
+            assert p.name == f"{layout.upper()}_{g.upper()}.npz"
+    m = _measure(synthetic.model_path(gender="male"))
+    f = _measure(synthetic.model_path(gender="female"))
+    n = _measure(synthetic.model_path())
+    assert m["height"] > n["height"] + 0.06 > f["height"] + 0.12  # 1.79 / 1.70 / 1.62 m
+    assert m["shoulders"] / m["hips"] > n["shoulders"] / n["hips"] > f["shoulders"] / f["hips"]
+    assert m["arm"] > n["arm"] > f["arm"]
+    assert f["chest_depth"] / f["height"] > n["chest_depth"] / n["height"]
+
+
+def test_fit_default_model_folder_finds_gendered_files(cache):
+    """``jsmplx fit`` without --model-folder loads SMPLX_<GENDER> of the procedural bodies."""
+    from jsmplx._config import FitConfig
+    from jsmplx._engine import _model_path
+    from jsmplx._pipeline import EngineOptions
+
+    for g in ("neutral", "male", "female"):
+        p = _model_path(EngineOptions(FitConfig(), g, None, None, 118, 1))
+        model = jsmplx.load_model(p, gender=g)
+        assert p.name == f"SMPLX_{g.upper()}.npz" and model.gender == g

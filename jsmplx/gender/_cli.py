@@ -120,6 +120,8 @@ def run(args: argparse.Namespace) -> int:
         if args.quiet:
             for e in counts["errors"]:
                 print(e, file=sys.stderr)
+        elif counts["male"] or counts["female"]:
+            print("fit with 'jsmplx fit --gender-label pd' to use the gendered models")
         return 0 if counts["files"] else 1
     except (FileNotFoundError, ValueError) as err:
         print(f"jsmplx: gender: {err}", file=sys.stderr)

@@ -79,7 +79,7 @@ def render_crops(
     frames = synthetic.make_frames(
         n, seed=int(rng.integers(2**31)), image_size=image_size, focal_length=(1500.0, 6000.0),
         fill=(0.78, 0.95), yaw_deg=110.0, noise_px=1.0, confidence=(0.35, 1.0),
-        drop_prob=0.04, render=False, model_file=path, prefix=f"{gender}_",
+        drop_prob=0.04, render=False, model_file=path, prefix=f"{gender}_", jit_forward=True,
     )  # fmt: skip
     w, h = image_size
     crops, rejected = [], 0

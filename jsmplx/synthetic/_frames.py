@@ -137,6 +137,7 @@ def make_frames(
     render: bool = True,
     prefix: str = "synth_",
     model_file: str | pathlib.Path | None = None,
+    jit_forward: bool = False,
 ) -> list[Frame]:
     """``n`` synthetic frames with ground truth (see the module docstring).
 
@@ -150,6 +151,8 @@ def make_frames(
     (165), ``joints`` (P, 144, 3) and ``vertices`` in camera coordinates, ``keypoints`` (P, 137,
     3) exact projections in OpenPose order with visibility, ``focal_length``,
     ``camera_center``, ``camera_rotation``, ``camera_translation`` and ``image_size``.
+    ``jit_forward`` compiles the body model's forward pass once (worth it from a few dozen
+    frames on; by default it runs op by op).
     """
     import jax.numpy as jnp
 
@@ -161,6 +164,10 @@ def make_frames(
     dtype = jnp.float64 if jnp.zeros(()).dtype == jnp.float64 else jnp.float32  # x64 if enabled
     model = load_model(path, use_pca=False, flat_hand_mean=True, use_face_contour=True, dtype=dtype)
     faces = np.asarray(model.faces)
+    if jit_forward:
+        import jax
+
+        forward = jax.jit(forward)  # noqa: F811 - the same function, compiled once
     rng = np.random.default_rng(seed)
     total = n * persons
     body = sample_body_poses(total, int(rng.integers(2**31)))
