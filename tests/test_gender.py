@@ -244,7 +244,7 @@ def test_cli_train_on_a_crop_folder(tmp_path, capsys) -> None:
     from jsmplx._cli import main
 
     x, y = _toy(16, np.random.default_rng(2), side=208)
-    for k, name in enumerate(gender.CLASSES):
+    for name in gender.CLASSES:
         (tmp_path / "d" / name).mkdir(parents=True)
     for i, (im, k) in enumerate(zip(x, y, strict=True)):
         Image.fromarray(im).save(tmp_path / "d" / gender.CLASSES[k] / f"{i}.png")
