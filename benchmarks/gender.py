@@ -6,9 +6,10 @@ the same settings: once with SMPLX_MALE (the gendered model §9 selects for a co
 and once with SMPLX_NEUTRAL (the baseline: what the fit uses without a gender label). The
 three procedural bodies share their topology, so PA-v2v (vertex-to-vertex error after a
 similarity Procrustes alignment of the vertices, mm) compares the fitted mesh with the true
-one directly; body PA-MPJPE (22 body joints) is reported too.
+one directly (mm); body PA-MPJPE (22 body joints) is reported too. Frames whose limbs the fit
+flips in depth have errors of 100+ mm with either model, so the median is the better summary.
 
-    python -m benchmarks.gender [--frames 4] [--iters 30] [--no-record]
+    python -m benchmarks.gender [--frames 8] [--iters 100] [--no-record]
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ from ._common import append_results, command_line
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--frames", type=int, default=4)
-    ap.add_argument("--iters", type=int, default=30, help="L-BFGS iterations per stage")
+    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--iters", type=int, default=100, help="L-BFGS iterations per stage")
     ap.add_argument("--pca", type=int, default=6, help="hand PCA components")
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--no-record", action="store_true")
@@ -59,15 +60,16 @@ def main(argv: list[str] | None = None) -> None:
         }
         print(g, {k: np.round(v, 1) for k, v in res[g].items()}, flush=True)
     rows = [
-        "| model | PA-v2v per frame (mm) | mean PA-v2v (mm) | mean body PA-MPJPE (mm) | "
-        "fit time incl. compile (s) |",
-        "|---|---|---:|---:|---:|",
+        "| model | PA-v2v per frame (mm) | median PA-v2v | mean PA-v2v | median body "
+        "PA-MPJPE | fit time incl. compile (s) |",
+        "|---|---|---:|---:|---:|---:|",
     ]
     for g in ("neutral", "male"):
         r = res[g]
         per = " ".join(f"{e:.1f}" for e in r["v2v"])
-        rows.append(f"| SMPLX_{g.upper()} | {per} | {r['v2v'].mean():.1f} | "
-                    f"{r['mpjpe'].mean():.1f} | {r['time']:.0f} |")  # fmt: skip
+        med, mean, pj = np.median(r["v2v"]), r["v2v"].mean(), np.median(r["mpjpe"])
+        rows.append(f"| SMPLX_{g.upper()} | {per} | {med:.1f} | {mean:.1f} | {pj:.1f} | "
+                    f"{r['time']:.0f} |")  # fmt: skip
     better = int((res["male"]["v2v"] < res["neutral"]["v2v"]).sum())
     load = os.getloadavg()[0]
     text = (

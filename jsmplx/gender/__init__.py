@@ -39,6 +39,7 @@ from ._network import logits_train as logits_train
 from ._network import preprocess as preprocess
 from ._network import probabilities as probabilities
 from ._synth import render_crops as render_crops
+from ._synth import render_frames as render_frames
 from ._train import TrainConfig as TrainConfig
 from ._train import TrainResult as TrainResult
 from ._train import classifier_loss as classifier_loss
@@ -50,8 +51,8 @@ __all__ = [
     "MIN_CROP_PX", "PART_GROUPS", "CropBox", "crop_box", "extract_crop", "THRESHOLD",
     "classify_crops", "gender_label", "label_folder", "demo_path", "from_state_dict", "load",
     "load_demo", "load_imagenet", "read_torchvision_state_dict", "replace_head", "save",
-    "to_state_dict", "CLASSES",
-    "INPUT_SIZE", "BasicBlock", "Conv2d", "ResNetParams", "features", "init", "logits",
-    "logits_train", "preprocess", "probabilities", "render_crops", "TrainConfig", "TrainResult",
-    "classifier_loss", "evaluate", "load_crop_folder", "train",
+    "to_state_dict", "CLASSES", "INPUT_SIZE", "BasicBlock", "Conv2d", "ResNetParams",
+    "features", "init", "logits", "logits_train", "preprocess", "probabilities",
+    "render_crops", "render_frames", "TrainConfig", "TrainResult", "classifier_loss",
+    "evaluate", "load_crop_folder", "train",
 ]  # fmt: skip

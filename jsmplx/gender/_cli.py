@@ -70,6 +70,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    "without ImageNet weights; default 0)")  # fmt: skip
     t.add_argument("--scratch-lr", type=float, default=1e-3)
     t.add_argument("--epochs-per-lr", type=int, default=2)
+    t.add_argument("--head-lrs", type=float, nargs="+", default=[1e-3, 1e-4, 1e-5, 1e-6],
+                   help="learning rates of the head-only stage (default: §9.2's)")  # fmt: skip
+    t.add_argument("--full-lrs", type=float, nargs="+", default=[5e-5, 1e-5, 1e-6, 1e-7],
+                   help="learning rates of the whole-network stage (default: §9.2's)")  # fmt: skip
     t.add_argument("--batch-size", type=int, default=32)
     t.add_argument("--weight-decay", type=float, default=1e-4)
     t.add_argument("--val-fraction", type=float, default=0.1)
@@ -92,6 +96,7 @@ def _train(args: argparse.Namespace) -> int:
     config = TrainConfig(
         width=args.width if init is None else init.width, scratch_epochs=args.scratch_epochs,
         scratch_lr=args.scratch_lr, epochs_per_lr=args.epochs_per_lr,
+        head_lrs=tuple(args.head_lrs), full_lrs=tuple(args.full_lrs),
         batch_size=args.batch_size, weight_decay=args.weight_decay,
         val_fraction=args.val_fraction, seed=args.seed,
     )  # fmt: skip

@@ -16,7 +16,7 @@ import numpy as np
 from ._crop import crop_box, extract_crop
 from ._network import CLASSES, INPUT_SIZE
 
-__all__ = ["render_crops"]
+__all__ = ["render_frames", "render_crops"]
 
 _SKIN = (15, 22, 23, 24, 12, *range(25, 55), 20, 21)  # head, jaw, eyes, neck, fingers, wrists
 _TOP = (0, 3, 6, 9, 13, 14, 16, 17)
@@ -53,19 +53,20 @@ def _background(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
     return img
 
 
-def render_crops(
+def render_frames(
     n: int,
     gender: str,
     seed: int = 0,
     *,
     image_size: tuple[int, int] = (256, 256),
-    size: int = INPUT_SIZE,
-) -> tuple[np.ndarray, int]:
-    """``n`` frames of the ``gender`` ("male"/"female") procedural body rendered and cropped.
+    fill: tuple[float, float] = (0.78, 0.95),
+    yaw_deg: float = 110.0,
+) -> list:
+    """``n`` synthetic frames (:class:`jsmplx.synthetic.Frame`) of the ``gender`` body, each
+    picture rendered as described in the module docstring; the OpenPose keypoints carry 1 px
+    noise, confidences in [0.35, 1] and 4 % dropped points."""
+    import dataclasses
 
-    Returns the accepted crops ``(m, size, size, 3)`` uint8 and the number of frames whose
-    person failed the §9.1 criteria (``m + rejected = n``).
-    """
     from .. import synthetic
     from .._render import rasterize, shade
 
@@ -78,11 +79,11 @@ def render_crops(
     rng = np.random.default_rng(seed)
     frames = synthetic.make_frames(
         n, seed=int(rng.integers(2**31)), image_size=image_size, focal_length=(1500.0, 6000.0),
-        fill=(0.78, 0.95), yaw_deg=110.0, noise_px=1.0, confidence=(0.35, 1.0),
+        fill=fill, yaw_deg=yaw_deg, noise_px=1.0, confidence=(0.35, 1.0),
         drop_prob=0.04, render=False, model_file=path, prefix=f"{gender}_", jit_forward=True,
     )  # fmt: skip
     w, h = image_size
-    crops, rejected = [], 0
+    out = []
     for fr in frames:
         gt = fr.ground_truth
         verts = gt["vertices"][0]
@@ -94,11 +95,31 @@ def render_crops(
         img = np.where(ras.mask[..., None], inten * col, _background(rng, w, h))
         img = img * rng.uniform(0.7, 1.3) + rng.normal(0, 0.01, img.shape)
         img8 = np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
+        out.append(dataclasses.replace(fr, image=img8))
+    return out
+
+
+def render_crops(
+    n: int,
+    gender: str,
+    seed: int = 0,
+    *,
+    image_size: tuple[int, int] = (256, 256),
+    size: int = INPUT_SIZE,
+) -> tuple[np.ndarray, int]:
+    """``n`` frames of the ``gender`` ("male"/"female") procedural body rendered
+    (:func:`render_frames`) and cropped by the §9.1 criteria.
+
+    Returns the accepted crops ``(m, size, size, 3)`` uint8 and the number of frames whose
+    person failed the criteria (``m + rejected = n``).
+    """
+    crops, rejected = [], 0
+    for fr in render_frames(n, gender, seed, image_size=image_size):
         body = np.asarray(fr.keypoints["people"][0]["pose_keypoints_2d"]).reshape(-1, 3)
         box = crop_box(body)
         if not box.ok:
             rejected += 1
             continue
-        crops.append(extract_crop(img8, box, size))
+        crops.append(extract_crop(fr.image, box, size))
     out = np.stack(crops) if crops else np.zeros((0, size, size, 3), np.uint8)
     return out, rejected

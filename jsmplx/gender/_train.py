@@ -56,12 +56,14 @@ class TrainConfig:
 
 
 class TrainResult(NamedTuple):
-    """Best-validation parameters, their validation loss / accuracy, and per-epoch history."""
+    """Best-validation parameters, their validation loss / accuracy, per-epoch history, and
+    the parameters after the last epoch."""
 
     params: ResNetParams
     best_val_loss: float
     best_val_accuracy: float
     history: list[dict[str, Any]]
+    last_params: ResNetParams
 
 
 def _l2(tree: Any) -> Array:
@@ -294,7 +296,7 @@ def train(
     full_stage(config.full_lrs, config.epochs_per_lr, "full")
     if bar is not None:
         bar.close()
-    return TrainResult(best[2], float(best[0]), float(best[1]), history)
+    return TrainResult(best[2], float(best[0]), float(best[1]), history, params)
 
 
 def load_crop_folder(
