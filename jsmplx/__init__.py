@@ -3,12 +3,13 @@
 The public API is stated here once; modules whose names start with ``_`` are private.
 Sub-modules with their own public API: :mod:`jsmplx.vposer`, :mod:`jsmplx.priors`,
 :mod:`jsmplx.collision`, :mod:`jsmplx.openpose`, :mod:`jsmplx.keypoints`,
-:mod:`jsmplx.synthetic`, :mod:`jsmplx.evaluate`, :mod:`jsmplx.sequence`. ``__all__`` lists every
-public name.
+:mod:`jsmplx.synthetic`, :mod:`jsmplx.evaluate`, :mod:`jsmplx.sequence`, :mod:`jsmplx.gender`.
+``__all__`` lists every public name.
 """
 
 from . import collision as collision
 from . import evaluate as evaluate
+from . import gender as gender
 from . import keypoints as keypoints
 from . import openpose as openpose
 from . import priors as priors
@@ -103,6 +104,7 @@ def __getattr__(name: str) -> object:
 __all__ = [
     "collision",
     "evaluate",
+    "gender",
     "keypoints",
     "openpose",
     "priors",
