@@ -10,6 +10,7 @@ from . import collision as collision
 from . import openpose as openpose
 from . import priors as priors
 from . import vposer as vposer
+from ._backend import backend_choices as backend_choices
 from ._camera import estimate_depth as estimate_depth
 from ._camera import project as project
 from ._config import FitConfig as FitConfig

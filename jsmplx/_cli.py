@@ -97,7 +97,8 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="persons per compiled batch (default: 8); the last batch is padded",
+        help="persons per compiled batch (default: 8 on a CPU, 256 on a GPU); the last "
+        "batch is padded",
     )
     g.add_argument(
         "--focal-length",
@@ -221,6 +222,8 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
         help="do not keep compiled programs between runs (default: kept in "
         "$JSMPLX_CACHE/xla or ~/.cache/jsmplx/xla, unless JAX_COMPILATION_CACHE_DIR is set)",
     )
+    if not demo:
+        _add_process_options(p)
     g = p.add_argument_group("plug-ins (advanced)")
     g.add_argument(
         "--engine",
@@ -229,6 +232,64 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
         help="fitting engine factory (default: jsmplx._engine:make_engine); see "
         "jsmplx._pipeline.FitEngine",
     )
+
+
+def _add_process_options(p: argparse.ArgumentParser) -> None:
+    """Options of a run split over several processes or hosts (each fits its share)."""
+    g = p.add_argument_group(
+        "several processes or hosts (each fits every N-th frame of the sorted frame names)"
+    )
+    g.add_argument(
+        "--shard",
+        default=None,
+        metavar="I/N",
+        help="fit share I of N (0 <= I < N) without any communication, e.g. in a SLURM array: "
+        "--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT",
+    )
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="start jax.distributed (coordinator, process count and id detected from the "
+        "cluster, e.g. SLURM srun) and fit the share of jax.process_index()",
+    )
+    g.add_argument(
+        "--coordinator",
+        default=None,
+        metavar="HOST:PORT",
+        help="jax.distributed coordinator address (with --num-processes and --process-id)",
+    )
+    g.add_argument("--num-processes", dest="num_processes", type=int, default=None, metavar="N")
+    g.add_argument("--process-id", dest="process_id", type=int, default=None, metavar="I")
+
+
+def _process_share(args: argparse.Namespace) -> tuple[int, int] | str:
+    """``(index, count)`` of this process (starting ``jax.distributed`` when asked), or a
+    one-line error."""
+    shard = getattr(args, "shard", None)
+    coordinator = getattr(args, "coordinator", None)
+    if shard is not None:
+        try:
+            i, n = (int(x) for x in shard.split("/"))
+        except ValueError:
+            return f"fit: --shard {shard!r}: expected I/N with integers"
+        if not 0 <= i < n:
+            return f"fit: --shard {shard!r}: need 0 <= I < N"
+        return i, n
+    if coordinator is None and not getattr(args, "distributed", False):
+        return 0, 1
+    import jax
+
+    if coordinator is not None:
+        if args.num_processes is None or args.process_id is None:
+            return "fit: --coordinator needs --num-processes and --process-id"
+        jax.distributed.initialize(
+            coordinator_address=coordinator,
+            num_processes=args.num_processes,
+            process_id=args.process_id,
+        )
+    else:
+        jax.distributed.initialize()
+    return jax.process_index(), jax.process_count()
 
 
 def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
@@ -398,6 +459,10 @@ def _build_config(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
             _err(f"warning: {w.message}")
     if args.batch_size is not None:
         cfg.batch_size = args.batch_size
+    elif not args.config:  # neither the command line nor a config file: the backend's default
+        from ._backend import default_batch_size
+
+        cfg.batch_size = default_batch_size()
     if args.focal_length is not None:
         cfg.focal_length = args.focal_length
     if args.use_face_contour is not None:
@@ -481,6 +546,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from ._config import ConfigError
     from ._pipeline import EXIT_USAGE, run_fit
 
+    share = _process_share(args)  # before anything starts a JAX backend
+    if isinstance(share, str):
+        _err(share)
+        return EXIT_USAGE
     try:
         cfg, run = _build_config(args)
     except ConfigError as err:
@@ -498,6 +567,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         _err("fit: --image-size needs two positive integers W H")
         return EXIT_USAGE
     opts = _run_options(args, run, str(data), str(out))
+    opts.process_index, opts.process_count = share
     summary = run_fit(opts, cfg, _engine_factory(args.engine), quiet=args.quiet)
     return summary.exit_code
 
@@ -647,6 +717,9 @@ def _enable_compile_cache(args: argparse.Namespace) -> None:
         _err(f"{path}: compile cache disabled ({err.strerror or err})")
         return
     jax.config.update("jax_compilation_cache_dir", str(path))
+    # keep every program, also the many that compile in well under JAX's default 1 s threshold
+    # (a warm run then compiles nothing)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -35,6 +35,8 @@ __all__ = [
     "scan_data_folder",
     "select_gender",
     "make_batches",
+    "process_share",
+    "summary_name",
 ]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -383,3 +385,36 @@ def make_batches(rows: Sequence[PersonRow], batch_size: int) -> list[Batch]:
                 )
             )
     return batches
+
+
+def process_share(scan: ScanResult, index: int, count: int) -> ScanResult:
+    """The part of ``scan`` that process ``index`` of ``count`` fits.
+
+    Frame ``k`` of the sorted frame names belongs to process ``k mod count``: deterministic by
+    name (every process of a run computes the same split from the same folder), balanced, and
+    each frame — so each output file — belongs to exactly one process. Failures and skipped
+    persons follow their frame; those of no frame (a missing folder) and the warnings stay with
+    process 0. ``count == 1`` returns ``scan`` unchanged.
+    """
+    if not 0 <= index < count:
+        raise ValueError(f"process index {index} outside 0..{count - 1}")
+    if count == 1:
+        return scan
+    mine = {f for k, f in enumerate(scan.frames) if k % count == index}
+
+    def keep(frame: object) -> bool:
+        return frame in mine if frame is not None else index == 0
+
+    return ScanResult(
+        frames=[f for f in scan.frames if f in mine],
+        rows=[r for r in scan.rows if r.frame in mine],
+        failures=[f for f in scan.failures if keep(f.frame)],
+        skipped=[s for s in scan.skipped if keep(s.get("frame"))],
+        warnings=list(scan.warnings) if index == 0 else [],
+    )
+
+
+def summary_name(index: int, count: int) -> str:
+    """File name of a process's summary: ``summary.json`` for a single process, else
+    ``summary.<index>-of-<count>.json`` (one per process, none written twice)."""
+    return "summary.json" if count <= 1 else f"summary.{index:03d}-of-{count:03d}.json"

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from . import openpose
+from . import _backend, openpose
 from . import vposer as _vposer
 from ._camera import project
 from ._config import FitConfig
@@ -26,9 +26,10 @@ from .priors import load_gmm
 
 __all__ = ["SMPLifyXEngine", "make_engine", "COLLISION_CAPACITY"]
 
-#: Intersecting triangle pairs kept per mesh and evaluation (the reference keeps up to 128 per
-#: triangle; a fitted body rarely has more than a few hundred pairs in all).
-COLLISION_CAPACITY = 2048
+#: Intersecting triangle pairs kept per mesh and evaluation on the CPU (the reference keeps up to
+#: 128 per triangle; a fitted body rarely has more than a few hundred pairs in all); the value
+#: used is :func:`jsmplx._backend.collision_capacity` of the running backend.
+COLLISION_CAPACITY = _backend.collision_capacity("cpu")
 
 
 def _model_path(options: EngineOptions) -> pathlib.Path:
@@ -85,7 +86,7 @@ class SMPLifyXEngine:
         if cfg.interpenetration:
             collision = self_collision(
                 self.model,
-                max_collisions=COLLISION_CAPACITY,
+                max_collisions=_backend.collision_capacity(),
                 sigma=cfg.df_cone_height,
                 penalize_outside=cfg.penalize_outside,
             )

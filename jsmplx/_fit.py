@@ -21,6 +21,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Float
 
+from . import _backend
 from . import collision as _collision
 from ._camera import estimate_depth
 from ._forward import forward
@@ -135,8 +136,9 @@ class SelfCollision(eqx.Module):
     def detect(self, vertices: Float[Array, "V 3"]) -> tuple[Array, Array, Array]:
         """Colliding face pairs of the posed mesh (no gradient): ``pairs, count, overflow``.
 
-        Under ``vmap`` the meshes are processed one after the other (``lax.map``): on CPU the
-        batched gathers of a vmapped traversal are slower than a loop (benchmarks/RESULTS.md).
+        Under ``vmap`` the meshes are processed one after the other (``lax.map``) on CPU, where
+        the batched gathers of a vmapped traversal are slower than a loop (benchmarks/RESULTS.md),
+        and all at once elsewhere: :func:`jsmplx._backend.collision_batching` decides.
         """
         tris = jax.lax.stop_gradient(vertices[self.faces])
 
@@ -152,6 +154,8 @@ class SelfCollision(eqx.Module):
                 a if b else jnp.broadcast_to(a, (axis_size, *a.shape))
                 for a, b in zip((t, faces, parts, parents), in_batched, strict=True)
             ]
+            if _backend.collision_batching() == "vmap":  # chosen per backend (jsmplx._backend)
+                return jax.vmap(self._find)(*args), (True, True, True)
             return jax.lax.map(lambda a: self._find(*a), tuple(args)), (True, True, True)
 
         return run(tris, self.faces, self.face_parts, self.part_parents)
@@ -427,10 +431,10 @@ def _needs_flip(targets: np.ndarray, threshold: float) -> np.ndarray:
 
 
 def _shard(tree: Any, rows: int) -> Any:
-    n = jax.device_count()
+    n = jax.local_device_count()  # this process's devices (several processes: jsmplx._data)
     if n <= 1 or rows % n:
         return tree
-    mesh = Mesh(np.asarray(jax.devices()), ("batch",))
+    mesh = Mesh(np.asarray(jax.local_devices()), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
     return jax.device_put(tree, sharding)
 

@@ -15,6 +15,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse
@@ -369,11 +370,15 @@ def load_model(
 
     vids = _vertex_ids(vertex_ids, raw, kind, nv, p)
 
+    # cast in numpy, then transfer with device_put: jnp.asarray / a cast inside JAX compile one
+    # small program per array shape (~50 ms each on a CPU, most of the model's loading time)
+    np_dtype = jax.dtypes.canonicalize_dtype(dtype)
+
     def f(a: np.ndarray) -> Array:
-        return jnp.asarray(np.asarray(a, dtype=np.float64), dtype=dtype)
+        return jax.device_put(np.asarray(a, dtype=np_dtype))  # = via float64: one rounding
 
     def i(a: np.ndarray) -> Array:
-        return jnp.asarray(np.asarray(a, dtype=np.int32))
+        return jax.device_put(np.asarray(a, dtype=np.int32))
 
     return SMPLXModel(
         v_template=f(v_template),

@@ -31,7 +31,16 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from ._config import FitConfig
-from ._data import Batch, Failure, PersonRow, ScanResult, make_batches, scan_data_folder
+from ._data import (
+    Batch,
+    Failure,
+    PersonRow,
+    ScanResult,
+    make_batches,
+    process_share,
+    scan_data_folder,
+    summary_name,
+)
 from ._openpose_io import num_targets
 from ._write import (
     MESH_CONVENTIONS,
@@ -269,6 +278,8 @@ class RunOptions:
     progress: bool = True
     img_folder: str = "images"
     keyp_folder: str = "keypoints"
+    process_index: int = 0  # this process fits share process_index of process_count
+    process_count: int = 1  # (jsmplx._data.process_share); >1 writes summary.I-of-N.json
 
 
 @dataclass
@@ -561,6 +572,7 @@ def run_fit(
             img_folder=options.img_folder,
             keyp_folder=options.keyp_folder,
         )
+        scan = process_share(scan, options.process_index, options.process_count)
         timing["scan_s"] = time.perf_counter() - t0
         summary.frames_total = len(scan.frames)
         summary.skipped = list(scan.skipped)
@@ -827,15 +839,16 @@ def _finish(
     else:
         summary.exit_code = EXIT_NOTHING_FITTED
     out = pathlib.Path(options.output_folder)
+    name = summary_name(options.process_index, options.process_count)
     try:
-        write_json(out / "summary.json", summary.to_json())
+        write_json(out / name, summary.to_json())
     except Exception as err:  # noqa: BLE001 - a summary problem must not hide the results
-        log(f"{out / 'summary.json'}: cannot write the summary ({_one_line(err)})")
+        log(f"{out / name}: cannot write the summary ({_one_line(err)})")
     log(
         f"{summary.status}: {summary.persons_fitted} persons in {summary.frames_fitted} frames "
         f"fitted, {summary.persons_skipped_existing} already done, "
         f"{len(summary.failures)} failures; {total:.1f} s "
-        f"({summary.timing['frames_per_s']:.2f} frames/s); summary: {out / 'summary.json'}"
+        f"({summary.timing['frames_per_s']:.2f} frames/s); summary: {out / name}"
     )
 
 

@@ -11,6 +11,7 @@ machinery for the vertices of the colliding triangles.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
@@ -83,14 +84,23 @@ def joints_model(model: SMPLXModel) -> JointsModel:
     subset = np.unique(np.concatenate(need))
     lookup = np.zeros(model.num_vertices, np.int32)
     lookup[subset] = np.arange(subset.size, dtype=np.int32)
+    # numpy, then one device_put per array: eager JAX ops and jnp.asarray compile a program each
+    jr, vt, sd = (np.asarray(a) for a in (model.j_regressor, model.v_template, model.shapedirs))
+    pd = np.asarray(model.posedirs)
+    cols = (3 * subset[:, None] + np.arange(3)).reshape(-1)
     return JointsModel(
         model=model,
-        j_template=model.j_regressor @ model.v_template,
-        j_shapedirs=jnp.einsum("jv,vks->jks", model.j_regressor, model.shapedirs),
-        vertices=gather_vertices(model, jnp.asarray(subset, jnp.int32)),
-        vertex_joint_idx=jnp.asarray(lookup[np.asarray(model.vertex_joint_ids)]),
-        lmk_corner_idx=jnp.asarray(lookup[lmk]),
-        dynamic_corner_idx=jnp.asarray(
+        j_template=jax.device_put(jr @ vt),
+        j_shapedirs=jax.device_put(np.einsum("jv,vks->jks", jr, sd)),
+        vertices=VertexSubset(
+            v_template=jax.device_put(vt[subset]),
+            shapedirs=jax.device_put(sd[subset]),
+            posedirs=jax.device_put(pd[:, cols]),
+            lbs_weights=jax.device_put(np.asarray(model.lbs_weights)[subset]),
+        ),
+        vertex_joint_idx=jax.device_put(lookup[np.asarray(model.vertex_joint_ids)]),
+        lmk_corner_idx=jax.device_put(lookup[lmk]),
+        dynamic_corner_idx=jax.device_put(
             lookup[dyn] if dyn is not None else np.zeros((79, 17, 3), np.int32)
         ),
     )

@@ -1,0 +1,81 @@
+"""Backend-specific choices (jsmplx._backend) and the accelerator benchmark's CPU check.
+
+The two detection forms that the backend chooses between must find the same colliding pairs
+(the ``lax.map`` form is the oracle of the ``vmap`` form), and ``benchmarks/gpu.py --quick``
+must run end to end on the CPU.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jsmplx
+from jsmplx import collision as C
+from jsmplx._fit import SelfCollision
+from jsmplx.collision._demo_body import demo_body
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_choices_follow_the_backend(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("JSMPLX_COLLISION_BATCHING", raising=False)
+    cpu, gpu = jsmplx.backend_choices("cpu"), jsmplx.backend_choices("cuda")
+    assert (cpu.collision_batching, cpu.batch_size) == ("map", 8)
+    assert (gpu.collision_batching, gpu.batch_size) == ("vmap", 256)
+    assert jsmplx.backend_choices().backend == jax.default_backend()
+    monkeypatch.setenv("JSMPLX_COLLISION_BATCHING", "vmap")
+    assert jsmplx.backend_choices("cpu").collision_batching == "vmap"
+    monkeypatch.setenv("JSMPLX_COLLISION_BATCHING", "loop")
+    with pytest.raises(ValueError, match="JSMPLX_COLLISION_BATCHING"):
+        jsmplx.backend_choices()
+
+
+def test_vmap_detection_equals_map(monkeypatch: pytest.MonkeyPatch) -> None:
+    v, f, parts = demo_body(arm_flex=2.2, torso_subdiv=2, head_subdiv=1, limb_subdiv=1)
+    sc = SelfCollision(
+        faces=jnp.asarray(f, jnp.int32),
+        face_parts=jnp.asarray(parts, jnp.int32),
+        part_parents=jnp.asarray(np.asarray(C.SMPLX_PARENTS), jnp.int32),
+        max_collisions=512,
+        max_pairs=4096,
+        max_candidates=2048,
+    )
+    rng = np.random.default_rng(0)
+    verts = jnp.asarray(v[None] + 0.01 * rng.standard_normal((3, *v.shape)), jnp.float32)
+    out = {}
+    for form in ("map", "vmap"):
+        monkeypatch.setenv("JSMPLX_COLLISION_BATCHING", form)
+        out[form] = jax.jit(jax.vmap(sc.detect))(verts)  # traced anew: the form is read then
+    pairs_m, count_m, over_m = (np.asarray(x) for x in out["map"])
+    pairs_v, count_v, over_v = (np.asarray(x) for x in out["vmap"])
+    assert count_m.min() > 0 and not over_m.any()  # the flexed arm touches the torso
+    np.testing.assert_array_equal(count_v, count_m)
+    np.testing.assert_array_equal(over_v, over_m)
+    for b in range(3):
+        n = int(count_m[b])
+        assert {tuple(p) for p in pairs_v[b, :n]} == {tuple(p) for p in pairs_m[b, :n]}
+
+
+def test_gpu_benchmark_quick_runs_on_cpu() -> None:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("JAX_ENABLE_X64", None)
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks.gpu", "--quick", "--no-record", "--batching", "vmap"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("| ")]
+    assert any(r.startswith("| no collision | 2 |") for r in rows), proc.stdout
+    assert any(r.startswith("| collision (vmap) | 2 |") for r in rows), proc.stdout
