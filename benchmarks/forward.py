@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import subprocess
 import tempfile
@@ -77,25 +78,83 @@ def _params(batch: int, seed: int = 1) -> jsmplx.SMPLXParams:
     )  # fmt: skip
 
 
-def bench_jax(
-    path: pathlib.Path, batches: list[int], repeat: int = 5
-) -> dict[int, tuple[float, float]]:
-    model = jsmplx.load_model(path)
-    fwd = jax.jit(jax.vmap(jsmplx.forward, in_axes=(None, 0)))
+def _plain_rodrigues(aa: jax.Array) -> jax.Array:
+    """(N, 3) axis-angle → (N, 3, 3), the textbook formula with an epsilon in the angle."""
+    angle = jnp.linalg.norm(aa + 1e-8, axis=1, keepdims=True)
+    k = aa / angle
+    c, s = jnp.cos(angle)[:, :, None], jnp.sin(angle)[:, :, None]
+    zero = jnp.zeros_like(k[:, 0])
+    kx = jnp.stack([zero, -k[:, 2], k[:, 1], k[:, 2], zero, -k[:, 0], -k[:, 1], k[:, 0], zero], 1)
+    kx = kx.reshape(-1, 3, 3)
+    return jnp.eye(3, dtype=aa.dtype) + s * kx + (1 - c) * kx @ kx
 
-    def loss(params):
+
+def plain_lbs(model: jsmplx.SMPLXModel, params: jsmplx.SMPLXParams) -> tuple[jax.Array, ...]:
+    """Baseline: linear blend skinning written plainly in JAX, batched by hand (no vmap), the
+    way the PyTorch layer does it: dense (B, V, J) × (B, J, 16) skinning matrices, 4 × 4
+    homogeneous transforms, a joint-by-joint kinematic chain. Same outputs as
+    ``jsmplx.forward`` (vertices; joints, vertex joints, landmarks)."""
+    pose = jax.vmap(jsmplx.full_pose, in_axes=(None, 0))(model, params)
+    b = pose.shape[0]
+    coeffs = jnp.concatenate([params.betas, params.expression], axis=1)
+    v_shaped = model.v_template + jnp.einsum("bl,mkl->bmk", coeffs, model.shapedirs)
+    joints = jnp.einsum("bik,ji->bjk", v_shaped, model.j_regressor)
+    rot = _plain_rodrigues(pose.reshape(-1, 3)).reshape(b, -1, 3, 3)
+    feature = (rot[:, 1:] - jnp.eye(3, dtype=rot.dtype)).reshape(b, -1)
+    v_posed = v_shaped + (feature @ model.posedirs).reshape(b, -1, 3)
+    parents = np.array(model.parents)
+    rel = joints.at[:, 1:].add(-joints[:, parents[1:]])
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], rot.dtype), (*rel.shape[:2], 1, 4))
+    local = jnp.concatenate([jnp.concatenate([rot, rel[..., None]], -1), bottom], -2)
+    chain = [local[:, 0]]
+    for i in range(1, len(parents)):
+        chain.append(chain[parents[i]] @ local[:, i])
+    world = jnp.stack(chain, axis=1)
+    posed_joints = world[:, :, :3, 3]
+    jh = jnp.concatenate([joints, jnp.zeros_like(joints[..., :1])], -1)
+    corr = jnp.einsum("bjxy,bjy->bjx", world, jh)
+    rel_t = world.at[:, :, :, 3].add(-corr)
+    t = jnp.einsum("vj,bjc->bvc", model.lbs_weights, rel_t.reshape(b, -1, 16)).reshape(b, -1, 4, 4)
+    vh = jnp.concatenate([v_posed, jnp.ones_like(v_posed[..., :1])], -1)
+    verts = jnp.einsum("bvac,bvc->bva", t, vh)[..., :3]
+    tri = verts[:, model.faces[model.lmk_faces_idx]]
+    lmk = jnp.einsum("blcd,lc->bld", tri, model.lmk_bary_coords)
+    out_j = jnp.concatenate([posed_joints, verts[:, model.vertex_joint_ids], lmk], axis=1)
+    return verts + params.transl[:, None], out_j + params.transl[:, None]
+
+
+def _jax_programs(model: jsmplx.SMPLXModel) -> dict[str, tuple]:
+    """Compiled forward and forward+grad of jsmplx and of the plain-JAX baseline."""
+
+    def fwd_j(params):
         out = jax.vmap(jsmplx.forward, in_axes=(None, 0))(model, params)
-        return jnp.sum(out.vertices**2) + jnp.sum(out.joints**2)
+        return out.vertices, out.joints
 
-    grad = jax.jit(jax.value_and_grad(loss))
-    res = {}
+    def fwd_p(params):
+        return plain_lbs(model, params)
+
+    progs = {}
+    for name, fwd in (("jsmplx", fwd_j), ("plain", fwd_p)):
+
+        def loss(params, fwd=fwd):
+            v, j = fwd(params)
+            return jnp.sum(v**2) + jnp.sum(j**2)
+
+        progs[name] = (jax.jit(fwd), jax.jit(jax.value_and_grad(loss)))
+    return progs
+
+
+def bench_jax_round(
+    progs: dict[str, tuple], batches: list[int], repeat: int
+) -> dict[str, dict[int, tuple[float, float]]]:
+    """One round of bodies/s (forward, forward+grad) of every program at every batch size."""
+    res: dict[str, dict[int, tuple[float, float]]] = {n: {} for n in progs}
     for b in batches:
         p = _params(b)
-        tf = timeit(lambda p=p: fwd(model, p), repeat=repeat)
-        tg = timeit(lambda p=p: grad(p), repeat=repeat)
-        res[b] = (b / tf, b / tg)
-        print(f"jax   B={b:4d}: forward {b / tf:8.1f} bodies/s, "
-              f"forward+grad {b / tg:8.1f} bodies/s")  # fmt: skip
+        for name, (fwd, grad) in progs.items():
+            tf = timeit(lambda p=p, fwd=fwd: fwd(p), repeat=repeat, min_time=0.3)
+            tg = timeit(lambda p=p, grad=grad: grad(p), repeat=repeat, min_time=0.3)
+            res[name][b] = (b / tf, b / tg)
     return res
 
 
@@ -138,8 +197,6 @@ _TORCH_SCRIPT = textwrap.dedent(
 
 
 def bench_torch(python: str, folder: pathlib.Path, batches: list[int]) -> dict | None:
-    import os
-
     try:
         proc = subprocess.run(
             [python, "-c", _TORCH_SCRIPT, str(folder), json.dumps(batches), str(os.cpu_count())],
@@ -157,36 +214,76 @@ def bench_torch(python: str, folder: pathlib.Path, batches: list[int]) -> dict |
     return data
 
 
+def _median(values: list[float]) -> float:
+    return float(np.median(np.asarray(values)))
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="B = 1 and 64 only, best of 3")
     ap.add_argument("--torch-python", help="a Python with torch and smplx for the baseline")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (median taken)")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
     args = ap.parse_args(argv)
     batches = [1, 64] if args.quick else [1, 16, 64, 256]
+    load0 = os.getloadavg()
+    rounds: list[dict] = []
+    torch_rounds: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = pathlib.Path(tmp)
         path = write_official_size_model(folder)
-        res = bench_jax(path, batches, repeat=3 if args.quick else 5)
-        torch_res = bench_torch(args.torch_python, folder, batches) if args.torch_python else None
-    torch_head = " smplx/torch forward | smplx/torch forward+grad | ratio (fwd+grad) |"
-    rows = ["| B | jsmplx forward (bodies/s) | jsmplx forward+grad (bodies/s) |"
-            + (torch_head if torch_res else ""),
-            "|---|---|---|" + ("---|---|---|" if torch_res else "")]  # fmt: skip
+        progs = _jax_programs(jsmplx.load_model(path))
+        p2 = _params(2)
+        for a, b in zip(progs["jsmplx"][0](p2), progs["plain"][0](p2), strict=True):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-4)
+        for r in range(args.rounds):  # interleaved: jax, torch, jax, torch, ...
+            rounds.append(bench_jax_round(progs, batches, repeat=3 if args.quick else 5))
+            if args.torch_python:
+                t = bench_torch(args.torch_python, folder, batches)
+                if t is not None:
+                    torch_rounds.append(t)
+            print(f"round {r + 1}/{args.rounds} done", flush=True)
+    load1 = os.getloadavg()
+    med = {
+        name: {
+            b: tuple(_median([rd[name][b][k] for rd in rounds]) for k in (0, 1)) for b in batches
+        }
+        for name in progs
+    }
+    have_torch = bool(torch_rounds)
+    tmed = (
+        {b: tuple(_median([t["res"][str(b)][k] for t in torch_rounds]) for k in (0, 1))
+         for b in batches}
+        if have_torch else {}
+    )  # fmt: skip
+    head = ("| B | jsmplx forward | jsmplx fwd+grad | plain-JAX LBS forward | plain fwd+grad |"
+            " jsmplx / plain (fwd+grad) |")  # fmt: skip
+    sep = "|---|---|---|---|---|---|"
+    if have_torch:
+        head += " smplx/torch forward | smplx/torch fwd+grad | jsmplx / torch (fwd+grad) |"
+        sep += "---|---|---|"
+    rows = [head, sep]
     for b in batches:
-        f, g = res[b]
-        row = f"| {b} | {f:.1f} | {g:.1f} |"
-        if torch_res:
-            tf, tg = torch_res["res"][str(b)]
+        f, g = med["jsmplx"][b]
+        pf, pg = med["plain"][b]
+        row = f"| {b} | {f:.1f} | {g:.1f} | {pf:.1f} | {pg:.1f} | {g / pg:.2f}× |"
+        if have_torch:
+            tf, tg = tmed[b]
             row += f" {tf:.1f} | {tg:.1f} | {g / tg:.2f}× |"
         rows.append(row)
+        print(row)
     body = (
         f"Random SMPL-X model of official size: {NV} vertices, {NF} faces, 486 pose dims, "
-        "10 + 10 blend shapes, 6 hand PCA components, float32. forward+grad = value and gradient "
-        "of Σ|v|² + Σ|J|² w.r.t. all parameters."
-        + (f" Baseline: smplx (PyTorch {torch_res['torch']}) on the same file, same machine, "
-           "same run." if torch_res else " No PyTorch baseline in this run.")
-        + "\n\n" + "\n".join(rows)
+        "10 + 10 blend shapes, 6 hand PCA components, float32; bodies/s. forward+grad = value "
+        "and gradient of Σ|v|² + Σ|J|² w.r.t. all parameters. Baselines in the same run: a "
+        "plain-JAX LBS (benchmarks/forward.py `plain_lbs`: hand-batched, dense 4×4 skinning, "
+        "joint-by-joint chain)"
+        + (f" and smplx (PyTorch {torch_rounds[0]['torch']}) on the same file" if have_torch
+           else "; no PyTorch baseline in this run")
+        + f". Median of {args.rounds} interleaved rounds (each the best of several timed "
+        f"calls). Load average (1 min) {load0[0]:.1f} at the start, {load1[0]:.1f} at the end "
+        f"on {os.cpu_count()} cores: the machine was shared, the numbers are upper bounds on "
+        "the time (lower bounds on the speed).\n\n" + "\n".join(rows)
     )  # fmt: skip
     if not args.no_record:
         cmd = command_line("forward", argv)

@@ -1,6 +1,6 @@
 """End-to-end scale: ``jsmplx fit`` of many synthetic frames, peak memory and frames/s.
 
-For each size ``N`` (default 200 and 1,000 frames) the synthetic single-person frames of
+For each size ``N`` (default 100 and 1,000 frames) the synthetic single-person frames of
 :func:`jsmplx.synthetic.make_frames` are written as a data folder, then ``python -m jsmplx fit``
 runs on it as a user runs it (default options: VPoser demo prior, collision stages, overlays,
 meshes; ``--batch-size 64``; a fresh compile-cache folder per size, so each size pays the same
@@ -11,7 +11,8 @@ size shows that frames are streamed (keypoints, images and results are not all h
 baseline of the target is the original SMPLify-X's 29.3 s/frame on this CPU (issue 14). The
 load average at the start and end is recorded: the machine may be shared.
 
-    python -m benchmarks.scale [--quick] [--frames 200,1000] [--batch-size 64] [--no-record]
+    python -m benchmarks.scale [--quick] [--frames 100,1000] [--batch-size 64] [--no-record]
+    python -m benchmarks.scale --small-job 8
 """
 
 from __future__ import annotations
@@ -30,11 +31,27 @@ from ._common import append_results, command_line
 ORIGINAL_S_PER_FRAME = 29.3  # the original SMPLify-X on this 2-core CPU (issue 14)
 
 
-def write_data(folder: pathlib.Path, n: int, seed: int = 0) -> pathlib.Path:
-    """``n`` synthetic frames in the reference data-folder layout (images/, keypoints/)."""
+def write_data(folder: pathlib.Path, n: int, base: pathlib.Path) -> pathlib.Path:
+    """``n`` frames in the reference data-folder layout (images/, keypoints/): the frames of the
+    ``base`` folder repeated under new names (making a synthetic frame costs more than
+    fitting it)."""
+    kin = sorted((base / "keypoints").glob("*_keypoints.json"))
+    for sub in ("keypoints", "images"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    for k in range(n):
+        src = kin[k % len(kin)]
+        stem = src.name[: -len("_keypoints.json")]
+        (folder / "keypoints" / f"f{k:06d}_keypoints.json").write_bytes(src.read_bytes())
+        img = next((base / "images").glob(f"{stem}.*"))
+        (folder / "images" / f"f{k:06d}{img.suffix}").write_bytes(img.read_bytes())
+    return folder
+
+
+def write_base(folder: pathlib.Path, n: int, seed: int = 0) -> pathlib.Path:
+    """``n`` distinct synthetic frames (grey images, exact keypoints)."""
     from jsmplx import synthetic
 
-    frames = synthetic.make_frames(n, seed, prefix="scale_", render=False)  # grey images
+    frames = synthetic.make_frames(n, seed, prefix="scale_", render=False)
     return synthetic.write_frames(frames, folder)
 
 
@@ -65,22 +82,56 @@ def run_fit(
     }
 
 
+def small_job(n: int, argv: list[str] | None, record: bool) -> None:
+    """A user's small job: ``jsmplx fit`` of ``n`` frames with a fresh cache folder (cold:
+    everything compiled), then the same command again (warm: programs from the cache)."""
+    load0 = os.getloadavg()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = pathlib.Path(tmp)
+        data = write_base(root / "data", n)
+        runs = [run_fit(data, root / f"out{k}", root / "cache", []) for k in range(2)]
+    load1 = os.getloadavg()
+    rows = ["| run | wall (s) | engine init (s) | fit (s) | render + write (s) | other (s) |",
+            "|---|---|---|---|---|---|"]  # fmt: skip
+    for name, r in zip(("cold (fresh cache)", "warm (same cache)"), runs, strict=True):
+        rest = r["wall_s"] - r["engine_init_s"] - r["fit_s"] - r["render_s"] - r["write_s"]
+        rows.append(f"| {name} | {r['wall_s']:.1f} | {r['engine_init_s']:.1f} | {r['fit_s']:.1f} "
+                    f"| {r['render_s'] + r['write_s']:.1f} | {rest:.1f} |")  # fmt: skip
+    body = (
+        f"`jsmplx fit` of {n} synthetic frames with the default options, as a user runs it: "
+        "first with an empty JSMPLX_CACHE folder, then again with the same folder. 'other' is "
+        "start-up (imports, scan) and exit. Load average (1 min) "
+        f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end on {os.cpu_count()} cores: "
+        "upper bounds when loaded.\n\n" + "\n".join(rows)
+    )
+    print(body)
+    if record:
+        append_results("Small job (cold and warm cache)", body, command_line("scale", argv))
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="8 and 16 frames, 2 iterations a stage")
-    ap.add_argument("--frames", default=None, help="comma-separated sizes (default 200,1000)")
+    ap.add_argument("--frames", default=None, help="comma-separated sizes (default 100,1000)")
     ap.add_argument("--batch-size", type=int, default=None, help="default 64 (quick: 8)")
+    ap.add_argument("--distinct", type=int, default=50, help="distinct synthetic frames")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
+    ap.add_argument("--small-job", type=int, default=None, metavar="N",
+                    help="instead: N frames cold then warm (issue 14: 8)")  # fmt: skip
     args = ap.parse_args(argv)
-    sizes = [int(s) for s in (args.frames or ("8,16" if args.quick else "200,1000")).split(",")]
+    if args.small_job:
+        small_job(args.small_job, argv, not args.no_record)
+        return
+    sizes = [int(s) for s in (args.frames or ("8,16" if args.quick else "100,1000")).split(",")]
     bs = args.batch_size or (8 if args.quick else 64)
     extra = ["--batch-size", str(bs)] + (["--maxiters", "2"] if args.quick else [])
     load0 = os.getloadavg()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         root = pathlib.Path(tmp)
+        base = write_base(root / "base", min(max(sizes), args.distinct))
         for n in sizes:
-            data = write_data(root / f"data{n}", n)
+            data = write_data(root / f"data{n}", n, base)
             r = run_fit(data, root / f"out{n}", root / f"cache{n}", extra)
             rows.append((n, r))
             print(f"N={n}: {r['wall_s']:.1f} s wall, {r['wall_s'] / n:.3f} s/frame, "
@@ -102,7 +153,8 @@ def main(argv: list[str] | None = None) -> None:
     growth = (r1["peak_rss_mib"] - r0["peak_rss_mib"]) / max(n1 - n0, 1) * 1024
     body = (
         f"`jsmplx fit` end to end on synthetic single-person frames (procedural body, exact 2D "
-        f"keypoints), {' '.join(extra)}, otherwise the default options (VPoser demo prior, "
+        f"keypoints; {args.distinct} distinct frames repeated under new names), "
+        f"{' '.join(extra)}, otherwise the default options (VPoser demo prior, "
         "collision stages, overlays and meshes written), a fresh compile cache per size "
         "(compilation included in the wall time). Peak RSS = ru_maxrss of the fit process. "
         f"Memory growth from {n0} to {n1} frames: {growth:.1f} KiB/frame. Baseline: the original "

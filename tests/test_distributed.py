@@ -66,6 +66,23 @@ def test_process_share_partitions_frames() -> None:
     assert summary_name(1, 2) == "summary.001-of-002.json"
 
 
+def test_shards_into_one_folder_equal_one_run(tmp_path: pathlib.Path) -> None:
+    # --shard I/N (a SLURM array) with the fake engine of test_cli: the pipeline's split alone
+    from test_cli import _fit, _good_folder
+
+    data = tmp_path / "data"
+    _good_folder(data, n=5)
+    assert _fit(data, tmp_path / "one", "-q") == 0
+    assert [_fit(data, tmp_path / "split", "-q", "--shard", f"{i}/3") for i in range(3)] == [0] * 3
+    assert _files(tmp_path / "split") == _files(tmp_path / "one")
+    parts = [json.loads((tmp_path / "split" / summary_name(i, 3)).read_text()) for i in range(3)]
+    fitted = [(e["frame"], e["person"]) for s in parts for e in s["fitted"]]
+    one = json.loads((tmp_path / "one" / "summary.json").read_text())
+    assert len(fitted) == len(set(fitted))
+    assert sorted(fitted) == sorted((e["frame"], e["person"]) for e in one["fitted"])
+    assert _fit(data, tmp_path / "bad", "-q", "--shard", "3/3") == 2  # usage error
+
+
 def test_two_processes_equal_one(tmp_path: pathlib.Path) -> None:
     from jsmplx._demo import write_demo_frames
 
