@@ -9,8 +9,8 @@ time of one compiled call and frames/s. The backend-specific choices in use
 (:mod:`jsmplx._backend`: collision detection under ``lax.map`` or ``vmap``, pair capacity) are
 recorded with the numbers; ``--batching map,vmap`` times both detection forms. The baseline in
 the same run is B = 1 on the same device (one frame at a time). Sized to finish in under 5
-minutes on one GPU; ``--quick`` runs B = 2 with one iteration a stage, a CPU check of the
-script (tests/test_backend.py).
+minutes on one GPU; ``--quick`` runs the collision program at B = 2 with one iteration a stage,
+a CPU check of the script (tests/test_backend.py).
 
     python -m benchmarks.gpu [--quick] [--batches 256,1024] [--iters N] [--batching vmap]
 """
@@ -73,7 +73,7 @@ def bench(
 
 def main(argv: list[str] | None = None) -> dict[str, dict[int, dict[str, float]]]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="B = 2, one iteration a stage (CPU check)")
+    ap.add_argument("--quick", action="store_true", help="B = 2, collision, 1 iteration")
     ap.add_argument("--batches", default=None, help="comma-separated batch sizes (256,1024)")
     ap.add_argument("--iters", type=int, default=None, help="L-BFGS iterations a stage")
     ap.add_argument("--batching", default=None, help="detection forms, e.g. map,vmap")
@@ -84,9 +84,10 @@ def main(argv: list[str] | None = None) -> dict[str, dict[int, dict[str, float]]
     frames = _targets(4 if args.quick else 16)
     choices = jsmplx.backend_choices()
     forms = args.batching.split(",") if args.batching else [choices.collision_batching]
-    base = [] if args.quick else [1]
+    base = [1]
     results: dict[str, dict[int, dict[str, float]]] = {}
-    results["no collision"] = bench(base + batches, False, iters, frames)
+    if not args.quick:  # quick: the collision program only (one compilation)
+        results["no collision"] = bench(base + batches, False, iters, frames)
     for form in forms:
         os.environ["JSMPLX_COLLISION_BATCHING"] = form
         results[f"collision ({form})"] = bench(batches, True, iters, frames)

@@ -77,5 +77,4 @@ def test_gpu_benchmark_quick_runs_on_cpu() -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("| ")]
-    assert any(r.startswith("| no collision | 2 |") for r in rows), proc.stdout
     assert any(r.startswith("| collision (vmap) | 2 |") for r in rows), proc.stdout

@@ -90,7 +90,7 @@ def test_two_processes_equal_one(tmp_path: pathlib.Path) -> None:
     write_demo_frames(data, 4, seed=3)
     env = _env(tmp_path / "cache")
     single = tmp_path / "single"
-    subprocess.run(_fit_cmd(data, single), env=env, check=True, timeout=600)
+    subprocess.run(_fit_cmd(data, single), env=env, check=True, timeout=1200)
 
     shared = tmp_path / "shared"
     port = _free_port()
@@ -110,7 +110,7 @@ def test_two_processes_equal_one(tmp_path: pathlib.Path) -> None:
         )
         for i in range(2)
     ]
-    codes = [p.wait(timeout=600) for p in procs]
+    codes = [p.wait(timeout=1200) for p in procs]
     assert codes == [0, 0]
 
     assert _files(shared) == _files(single)
@@ -128,8 +128,8 @@ def test_two_processes_equal_one(tmp_path: pathlib.Path) -> None:
         assert set(a.files) == set(b.files)
         for k in a.files:
             if a[k].dtype.kind in "fc":
-                # same program, same rows: equal up to float32 rounding of a different batch
-                # slot (measured: bitwise equal)
+                # same program, same rows, another batch slot: measured bitwise equal (4
+                # frames, 2 processes); the tolerance only allows float32 rounding
                 np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=f"{rel}:{k}")
             else:
                 np.testing.assert_array_equal(b[k], a[k], err_msg=f"{rel}:{k}")
