@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--frames", default=None, help="comma-separated sizes (default 100,1000)")
     ap.add_argument("--batch-size", type=int, default=None, help="default 64 (quick: 8)")
     ap.add_argument("--distinct", type=int, default=50, help="distinct synthetic frames")
+    ap.add_argument("--fit-args", default="", help="further jsmplx fit options, one string")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
     ap.add_argument("--small-job", type=int, default=None, metavar="N",
                     help="instead: N frames cold then warm (issue 14: 8)")  # fmt: skip
@@ -125,6 +126,7 @@ def main(argv: list[str] | None = None) -> None:
     sizes = [int(s) for s in (args.frames or ("8,16" if args.quick else "100,1000")).split(",")]
     bs = args.batch_size or (8 if args.quick else 64)
     extra = ["--batch-size", str(bs)] + (["--maxiters", "2"] if args.quick else [])
+    extra += args.fit_args.split()
     load0 = os.getloadavg()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
