@@ -33,6 +33,9 @@ SKIP = {"__init__", "__main__", "_common", "train_demo_vposer"}
 #: The accuracy experiments (they also have ``--quick`` sizes): left out of ``--quick``
 #: unless ``--all``, which keeps the quick run to the speed benchmarks of the suite.
 ACCURACY = {"synthetic", "evaluation", "sweep", "budget"}
+#: End-to-end and accelerator runs (whole `jsmplx fit` commands; a GPU-sized benchmark): left
+#: out of ``--quick`` unless ``--all`` or ``--only``, like the accuracy experiments.
+END_TO_END = {"scale", "gpu"}
 #: Preferred order (cheap first); modules not named here run after, alphabetically.
 ORDER = ("forward", "vposer", "collision", "solvers", "synthetic", "fit", "evaluation", "sweep")
 
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         names = [n for n in names if n in wanted]
     skip = {n.strip() for n in args.skip.split(",") if n.strip()}
     if args.quick and not args.all and not args.only:
-        skip |= ACCURACY
+        skip |= ACCURACY | END_TO_END
     names = [n for n in names if n not in skip]
     env = dict(os.environ)
     cache = None
