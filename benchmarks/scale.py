@@ -156,8 +156,8 @@ def main(argv: list[str] | None = None) -> None:
     body = (
         f"`jsmplx fit` end to end on synthetic single-person frames (procedural body, exact 2D "
         f"keypoints; {args.distinct} distinct frames repeated under new names), "
-        f"{' '.join(extra)}, otherwise the default options (VPoser demo prior, "
-        "collision stages, overlays and meshes written), a fresh compile cache per size "
+        f"options `{' '.join(extra)}`, the others at their defaults (default: VPoser demo "
+        "prior, collision stages, overlays and meshes written), a fresh compile cache per size "
         "(compilation included in the wall time). Peak RSS = ru_maxrss of the fit process. "
         f"Memory growth from {n0} to {n1} frames: {growth:.1f} KiB/frame. Baseline: the original "
         f"SMPLify-X at {ORIGINAL_S_PER_FRAME} s/frame on this CPU. Load average (1/5/15 min) at "
