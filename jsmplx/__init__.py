@@ -15,6 +15,7 @@ from . import openpose as openpose
 from . import priors as priors
 from . import sequence as sequence
 from . import vposer as vposer
+from ._backend import backend_choices as backend_choices
 from ._camera import estimate_depth as estimate_depth
 from ._camera import project as project
 from ._cli import main as main
@@ -111,6 +112,7 @@ __all__ = [
     "sequence",
     "synthetic",
     "vposer",
+    "backend_choices",
     "estimate_depth",
     "project",
     "main",

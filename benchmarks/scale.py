@@ -1,0 +1,174 @@
+"""End-to-end scale: ``jsmplx fit`` of many synthetic frames, peak memory and frames/s.
+
+For each size ``N`` (default 100 and 1,000 frames) the synthetic single-person frames of
+:func:`jsmplx.synthetic.make_frames` are written as a data folder, then ``python -m jsmplx fit``
+runs on it as a user runs it (default options: VPoser demo prior, collision stages, overlays,
+meshes; ``--batch-size 64``; a fresh compile-cache folder per size, so each size pays the same
+compilation). Recorded per size: wall time of the whole command, s/frame and frames/s, the
+command's own fit timing from ``summary.json``, and its peak resident memory (``ru_maxrss`` of
+that child process from ``os.wait4``). Memory that does not grow from the small to the large
+size shows that frames are streamed (keypoints, images and results are not all held). The
+baseline of the target is the original SMPLify-X's 29.3 s/frame on this CPU (issue 14). The
+load average at the start and end is recorded: the machine may be shared.
+
+    python -m benchmarks.scale [--quick] [--frames 100,1000] [--batch-size 64] [--no-record]
+    python -m benchmarks.scale --small-job 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+
+from ._common import append_results, command_line
+
+ORIGINAL_S_PER_FRAME = 29.3  # the original SMPLify-X on this 2-core CPU (issue 14)
+
+
+def write_data(folder: pathlib.Path, n: int, base: pathlib.Path) -> pathlib.Path:
+    """``n`` frames in the reference data-folder layout (images/, keypoints/): the frames of the
+    ``base`` folder repeated under new names (making a synthetic frame costs more than
+    fitting it)."""
+    kin = sorted((base / "keypoints").glob("*_keypoints.json"))
+    for sub in ("keypoints", "images"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    for k in range(n):
+        src = kin[k % len(kin)]
+        stem = src.name[: -len("_keypoints.json")]
+        (folder / "keypoints" / f"f{k:06d}_keypoints.json").write_bytes(src.read_bytes())
+        img = next((base / "images").glob(f"{stem}.*"))
+        (folder / "images" / f"f{k:06d}{img.suffix}").write_bytes(img.read_bytes())
+    return folder
+
+
+def write_base(folder: pathlib.Path, n: int, seed: int = 0) -> pathlib.Path:
+    """``n`` distinct synthetic frames (grey images, exact keypoints)."""
+    from jsmplx import synthetic
+
+    frames = synthetic.make_frames(n, seed, prefix="scale_", render=False)
+    return synthetic.write_frames(frames, folder)
+
+
+def run_fit(
+    data: pathlib.Path, out: pathlib.Path, cache: pathlib.Path, extra: list[str]
+) -> dict[str, float]:
+    """One ``python -m jsmplx fit`` process: wall s, peak RSS (MiB) and its summary timing."""
+    env = dict(os.environ, JSMPLX_CACHE=str(cache))
+    cmd = [sys.executable, "-m", "jsmplx", "fit", "--data-folder", str(data),
+           "--output-folder", str(out), "--no-progress", "-q", *extra]  # fmt: skip
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited with {proc.returncode}")
+    summary = json.loads((out / "summary.json").read_text())
+    peak_kib = usage.ru_maxrss  # KiB on Linux
+    return {
+        "wall_s": wall,
+        "peak_rss_mib": peak_kib / 1024.0,
+        "frames": summary["frames"]["fitted"],
+        "fit_s": summary["timing"]["fit_s"],
+        "engine_init_s": summary["timing"]["engine_init_s"],
+        "render_s": summary["timing"]["render_s"],
+        "write_s": summary["timing"]["write_s"],
+    }
+
+
+def small_job(n: int, argv: list[str] | None, record: bool) -> None:
+    """A user's small job: ``jsmplx fit`` of ``n`` frames with a fresh cache folder (cold:
+    everything compiled), then the same command again (warm: programs from the cache)."""
+    load0 = os.getloadavg()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = pathlib.Path(tmp)
+        data = write_base(root / "data", n)
+        runs = [run_fit(data, root / f"out{k}", root / "cache", []) for k in range(2)]
+    load1 = os.getloadavg()
+    rows = ["| run | wall (s) | engine init (s) | fit (s) | render + write (s) | other (s) |",
+            "|---|---|---|---|---|---|"]  # fmt: skip
+    for name, r in zip(("cold (fresh cache)", "warm (same cache)"), runs, strict=True):
+        rest = r["wall_s"] - r["engine_init_s"] - r["fit_s"] - r["render_s"] - r["write_s"]
+        rows.append(f"| {name} | {r['wall_s']:.1f} | {r['engine_init_s']:.1f} | {r['fit_s']:.1f} "
+                    f"| {r['render_s'] + r['write_s']:.1f} | {rest:.1f} |")  # fmt: skip
+    body = (
+        f"`jsmplx fit` of {n} synthetic frames with the default options, as a user runs it: "
+        "first with an empty JSMPLX_CACHE folder, then again with the same folder. 'other' is "
+        "start-up (imports, scan) and exit. Load average (1 min) "
+        f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end on {os.cpu_count()} cores: "
+        "upper bounds when loaded.\n\n" + "\n".join(rows)
+    )
+    print(body)
+    if record:
+        append_results("Small job (cold and warm cache)", body, command_line("scale", argv))
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="8 and 16 frames, 2 iterations a stage")
+    ap.add_argument("--frames", default=None, help="comma-separated sizes (default 100,1000)")
+    ap.add_argument("--batch-size", type=int, default=None, help="default 64 (quick: 8)")
+    ap.add_argument("--distinct", type=int, default=50, help="distinct synthetic frames")
+    ap.add_argument("--fit-args", default="", help="further jsmplx fit options, one string")
+    ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
+    ap.add_argument("--small-job", type=int, default=None, metavar="N",
+                    help="instead: N frames cold then warm (issue 14: 8)")  # fmt: skip
+    args = ap.parse_args(argv)
+    if args.small_job:
+        small_job(args.small_job, argv, not args.no_record)
+        return
+    sizes = [int(s) for s in (args.frames or ("8,16" if args.quick else "100,1000")).split(",")]
+    bs = args.batch_size or (8 if args.quick else 64)
+    extra = ["--batch-size", str(bs)] + (["--maxiters", "2"] if args.quick else [])
+    extra += args.fit_args.split()
+    load0 = os.getloadavg()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        root = pathlib.Path(tmp)
+        base = write_base(root / "base", min(max(sizes), args.distinct))
+        for n in sizes:
+            data = write_data(root / f"data{n}", n, base)
+            r = run_fit(data, root / f"out{n}", root / f"cache{n}", extra)
+            rows.append((n, r))
+            print(f"N={n}: {r['wall_s']:.1f} s wall, {r['wall_s'] / n:.3f} s/frame, "
+                  f"peak RSS {r['peak_rss_mib']:.0f} MiB", flush=True)  # fmt: skip
+    load1 = os.getloadavg()
+    table = [
+        "| frames | wall (s) | s/frame | frames/s | × original | fit (s) | engine init (s) | "
+        "render + write (s) | peak RSS (MiB) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for n, r in rows:
+        spf = r["wall_s"] / n
+        table.append(
+            f"| {n} | {r['wall_s']:.1f} | {spf:.3f} | {1 / spf:.2f} | "
+            f"{ORIGINAL_S_PER_FRAME / spf:.0f}× | {r['fit_s']:.1f} | {r['engine_init_s']:.1f} | "
+            f"{r['render_s'] + r['write_s']:.1f} | {r['peak_rss_mib']:.0f} |"
+        )
+    (n0, r0), (n1, r1) = rows[0], rows[-1]
+    growth = (r1["peak_rss_mib"] - r0["peak_rss_mib"]) / max(n1 - n0, 1) * 1024
+    body = (
+        f"`jsmplx fit` end to end on synthetic single-person frames (procedural body, exact 2D "
+        f"keypoints; {args.distinct} distinct frames repeated under new names), "
+        f"options `{' '.join(extra)}`, the others at their defaults (default: VPoser demo "
+        "prior, collision stages, overlays and meshes written), a fresh compile cache per size "
+        "(compilation included in the wall time). Peak RSS = ru_maxrss of the fit process. "
+        f"Memory growth from {n0} to {n1} frames: {growth:.1f} KiB/frame. Baseline: the original "
+        f"SMPLify-X at {ORIGINAL_S_PER_FRAME} s/frame on this CPU. Load average (1/5/15 min) at "
+        f"the start {load0[0]:.1f}/{load0[1]:.1f}/{load0[2]:.1f}, at the end "
+        f"{load1[0]:.1f}/{load1[1]:.1f}/{load1[2]:.1f} on {os.cpu_count()} cores: with a "
+        "loaded machine the times are upper bounds.\n\n" + "\n".join(table)
+    )
+    print(body)
+    if not args.no_record:
+        append_results("Scale (end to end)", body, command_line("scale", argv))
+
+
+if __name__ == "__main__":
+    main()
