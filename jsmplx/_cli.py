@@ -140,7 +140,23 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="L-BFGS iterations per stage (default: 30)",
+        help="cap on the L-BFGS iterations of each stage (default: 400; collision stages: 120)",
+    )
+    g.add_argument(
+        "--hypotheses",
+        type=int,
+        default=None,
+        metavar="K",
+        help="starting hypotheses per person (orientations, poses); the lowest final loss wins "
+        "(default: 8)",
+    )
+    g.add_argument(
+        "--ftol",
+        type=float,
+        default=None,
+        metavar="RTOL",
+        help="a stage ends when its relative loss change over 5 iterations is below this "
+        "(default: 1e-6; --maxiters caps it)",
     )
     g.add_argument(
         "--num-pca-comps",
@@ -410,6 +426,10 @@ def _build_config(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
         cfg.maxiters = args.maxiters
     if args.num_pca_comps is not None:
         cfg.num_pca_comps = args.num_pca_comps
+    if args.hypotheses is not None:
+        cfg.hypotheses = args.hypotheses
+    if args.ftol is not None:
+        cfg.ftol = args.ftol
     return cfg.validate("command line"), run
 
 

@@ -101,10 +101,15 @@ class FitConfig:
     # Solver.
     optim_type: str = "lbfgsls"
     lr: float = 1.0
-    maxiters: int = 150
-    collision_maxiters: int = 30
-    ftol: float = 1e-9
+    # caps per stage (a safety net: stages stop when the loss stops changing, see ftol)
+    maxiters: int = 400
+    collision_maxiters: int = 120
+    # relative loss change over 5 iterations that ends a stage (floored at float resolution)
+    ftol: float = 1e-6
     gtol: float = 1e-9
+    # Multi-hypothesis search (starting points per person, kept after the first stage).
+    hypotheses: int = 8
+    hypotheses_keep: int = 2
     # Batching.
     batch_size: int = 8
 
@@ -131,6 +136,10 @@ class FitConfig:
             raise ConfigError(f"{source}: num_pca_comps must be in 1..45, got {self.num_pca_comps}")
         if self.maxiters < 1:
             raise ConfigError(f"{source}: maxiters must be >= 1, got {self.maxiters}")
+        if not 1 <= self.hypotheses <= 16:
+            raise ConfigError(f"{source}: hypotheses must be in 1..16, got {self.hypotheses}")
+        if self.hypotheses_keep < 1:
+            raise ConfigError(f"{source}: hypotheses_keep must be >= 1, got {self.hypotheses_keep}")
         return self
 
     def to_dict(self) -> dict[str, Any]:

@@ -76,10 +76,12 @@ class SMPLifyXEngine:
         self.fit_options = FitOptions(
             max_iters=cfg.maxiters,
             collision_iters=min(cfg.maxiters, cfg.collision_maxiters),
-            camera_iters=min(cfg.maxiters, 30),
+            camera_iters=min(cfg.maxiters, FitOptions.camera_iters),
             use_collision=bool(cfg.interpenetration),
             flip_threshold=cfg.side_view_thsh,
             rtol=cfg.ftol,
+            hypotheses=cfg.hypotheses,
+            keep=min(cfg.hypotheses_keep, cfg.hypotheses),
         )
         collision = None
         if cfg.interpenetration:
@@ -158,6 +160,11 @@ class SMPLifyXEngine:
                         "orientation_flipped": bool(out["flipped"][i]),
                         "body_prior": self.prior.kind,
                         "stage_steps": np.asarray(out["stage_steps"][i]),
+                        "stage_capped": np.asarray(out["stage_capped"][i]),
+                        "hypothesis": int(out["hypothesis"][i]),
+                        "hypothesis_name": out["hypothesis_names"][i],
+                        "hypothesis_losses": np.asarray(out["hypothesis_losses"][i]),
+                        "hypothesis_prune_losses": np.asarray(out["hypothesis_prune_losses"][i]),
                     },
                 )
             )

@@ -1,11 +1,16 @@
 """The SMPLify-X fitting procedure, batched over persons and sharded over devices.
 
-For every person row: guess the camera depth from the torso (camera initialisation), solve the
+For every row: guess the camera depth from the torso (camera initialisation), solve the
 camera stage (translation and global orientation on the four torso keypoints), then the five
-annealing stages of REFERENCE §6, each one L-BFGS solve of :func:`jsmplx._objective.objective`.
-Rows are independent: the whole procedure is written for one row and ``jax.vmap``-ped; persons
-whose shoulders are close in 2D get a second row with the body turned by π about y, and the
-row with the lower final loss is kept (supplementary §3, orientation flip).
+annealing stages of REFERENCE §6, each an L-BFGS solve of :func:`jsmplx._objective.objective`
+run until its relative loss change is below the tolerance (or a cap is reached).
+
+Every person gets ``K`` starting hypotheses (:data:`HYPOTHESES`: the front/back flip of
+supplementary §3, tilts forward and back, turns about the vertical axis, everyday pose
+archetypes and fixed latent draws) as rows of one ``vmap``; after the first annealing stage
+the ``M`` rows with the lowest loss go on, and the lowest final objective wins. Persons are
+fitted in fixed chunks (``FitOptions.chunk``), so each runs the same compiled program whatever
+the batch size.
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ from ._objective import (
     stage,
 )
 from ._rotations import matrix_to_axis_angle, rodrigues
-from ._solver import DEFAULT_METHOD, minimize
+from ._solver import DEFAULT_METHOD, SolveStats, minimize
 from ._subset import forward_joints
 
 __all__ = [
@@ -49,7 +54,11 @@ __all__ = [
     "SelfCollision",
     "self_collision",
     "initial_orientations",
+    "HYPOTHESES",
+    "Hypotheses",
+    "make_hypotheses",
     "fit_rows",
+    "fit_persons",
     "fit",
     "prepare_frames",
 ]
@@ -59,32 +68,41 @@ __all__ = [
 class FitOptions:
     """Static settings of a fit (a change recompiles).
 
-    - ``max_iters``: L-BFGS iterations per stage without collision; ``collision_iters`` per
-      stage with it (None: ``max_iters``); ``camera_iters`` for the camera stage. SMPLify-X
-      runs blocks of 30 iterations, up to 30 blocks while the loss changes; the defaults
-      follow the accuracy/time trade-off measured in ``benchmarks/RESULTS.md``.
-    - ``method``: one of :data:`jsmplx._solver.METHODS`; ``history``: the L-BFGS memory;
-      ``rtol``: the relative-loss-change stop.
-    - ``flip_threshold``: 2D shoulder distance (px) under which the flipped orientation is
-      also tried (``inf``: always).
+    - Stopping: every stage runs until its relative loss change over the last ``window``
+      L-BFGS iterations is ≤ ``rtol`` (the reference's ``ftol`` test, never below a few
+      machine epsilons of the loss, :data:`jsmplx._solver.RESOLUTION_ULPS`, so it means the
+      same in float32 and float64), or its cap is spent: ``max_iters`` per stage without
+      collision, ``collision_iters`` per collision stage (None: ``max_iters``),
+      ``camera_iters`` for the camera stage. Caps are a safety net; ``FitResult.stage_capped``
+      says where one was hit. Defaults measured in ``benchmarks/RESULTS.md`` ("Hypotheses").
+    - Search: ``hypotheses`` starting points per person (the first K of :data:`HYPOTHESES`),
+      the ``keep`` lowest-loss ones continue after ``prune_after`` annealing stages (0: after
+      the camera stage). ``chunk`` persons form one compiled unit of work.
+    - ``method``: one of :data:`jsmplx._solver.METHODS`; ``history``: the L-BFGS memory.
+    - ``flip_threshold``: used by the row-level sweep (:mod:`jsmplx._sweep`) only: 2D
+      shoulder distance (px) under which its flipped row is added.
     - ``use_collision``: the self-collision term from stage ``collision_start`` on (set by
       :meth:`for_schedule`; ``None``: no collision stage).
     - ``collision_every``: detection cadence. Colliding pairs are detected every
       ``collision_every`` iterations and reused in between (the L-BFGS memory restarts at
-      each detection), so a collision stage runs ``ceil(collision_iters / collision_every)``
-      blocks.
+      each detection); a collision stage ends after a block whose solve met the tolerance.
     """
 
-    max_iters: int = 150
-    collision_iters: int | None = 30
-    camera_iters: int = 30
+    max_iters: int = 400
+    collision_iters: int | None = 120
+    camera_iters: int = 100
     method: str = DEFAULT_METHOD
     history: int = 10
-    rtol: float = 1e-9
+    rtol: float = 1e-6
+    window: int = 5
     flip_threshold: float = 25.0
     use_collision: bool = True
     collision_start: int | None = None
     collision_every: int = 30
+    hypotheses: int = 8
+    keep: int = 2
+    prune_after: int = 1
+    chunk: int = 4
 
     def for_schedule(self, schedule: StageWeights) -> FitOptions:
         """These options with ``collision_start`` set to the first stage of ``schedule`` whose
@@ -203,10 +221,14 @@ class FitResult(eqx.Module):
     """Result of one row (batched along a leading axis by :func:`fit_rows`).
 
     ``stage_losses[0]`` is the camera stage, ``[1:]`` the annealing stages; ``stage_start``
-    the loss at the start of each stage; ``terms`` the weighted terms at the end of each
-    annealing stage; ``loss`` the final objective value; ``collisions`` the number of
-    colliding face pairs of the final mesh (0 without a collision set-up);
-    ``collision_overflow`` whether a detection buffer overflowed during the fit.
+    the loss at the start of each stage, ``stage_steps`` its L-BFGS iterations and
+    ``stage_capped`` whether it stopped on its cap instead of its tolerance; ``terms`` the
+    weighted terms at the end of each annealing stage; ``loss`` the final objective value;
+    ``collisions`` the number of colliding face pairs of the final mesh (0 without a collision
+    set-up); ``collision_overflow`` whether a detection buffer overflowed during the fit.
+    ``hypothesis`` is the index of the winning starting point, ``hypothesis_losses`` the final
+    loss of every hypothesis (inf for those pruned) and ``hypothesis_prune_losses`` the loss of
+    every hypothesis where the search pruned (a row fit: one entry each).
     """
 
     variables: FitVariables
@@ -217,11 +239,15 @@ class FitResult(eqx.Module):
     stage_losses: Float[Array, " S1"]
     stage_start: Float[Array, " S1"]
     stage_steps: Array
+    stage_capped: Array
     terms: dict[str, Array]
     loss: Float[Array, ""]
     init_depth: Float[Array, ""]
     collisions: Array
     collision_overflow: Array
+    hypothesis: Array
+    hypothesis_losses: Array
+    hypothesis_prune_losses: Array
 
 
 def _pi_about(axis: int) -> np.ndarray:
@@ -241,6 +267,95 @@ def initial_orientations(flip: bool) -> np.ndarray:
     return np.asarray(matrix_to_axis_angle(jnp.asarray(rot)))
 
 
+# --------------------------------------------------------------------------------------------
+# Starting hypotheses
+# --------------------------------------------------------------------------------------------
+
+#: The ordered list of starting hypotheses: ``(name, turn, tilt, pose)``. ``turn`` (rad) turns the
+#: upright, camera-facing body about its own vertical axis, ``tilt`` (rad) then pitches it about
+#: its own left–right axis; ``pose`` names the initial body pose (``mean`` or an everyday
+#: archetype of :mod:`jsmplx._posegen`, or ``sample:k`` for the ``k``-th fixed latent draw).
+#: ``FitOptions.hypotheses = K`` uses the first ``K``; the order follows the measured gain of
+#: each (``benchmarks/hypotheses.py``).
+HYPOTHESES: tuple[tuple[str, float, float, str], ...] = (
+    ("front", 0.0, 0.0, "mean"),
+    ("back", np.pi, 0.0, "mean"),
+    ("front, tilt +0.6", 0.0, 0.6, "mean"),
+    ("front, tilt -0.6", 0.0, -0.6, "mean"),
+    ("front, squat", 0.0, 0.0, "squat"),
+    ("front, sit", 0.0, 0.0, "sit"),
+    ("front, kneel", 0.0, 0.0, "kneel"),
+    ("front, walk", 0.0, 0.0, "walk"),
+    ("back, tilt +0.6", np.pi, 0.6, "mean"),
+    ("back, tilt -0.6", np.pi, -0.6, "mean"),
+    ("left side", np.pi / 2, 0.0, "mean"),
+    ("right side", -np.pi / 2, 0.0, "mean"),
+    ("front, latent draw 0", 0.0, 0.0, "sample:0"),
+    ("front, latent draw 1", 0.0, 0.0, "sample:1"),
+    ("back, squat", np.pi, 0.0, "squat"),
+    ("back, sit", np.pi, 0.0, "sit"),
+)
+
+# _posegen archetype index of each named pose (standing, walking, sitting, squat, kneeling)
+_ARCHETYPE = {"walk": 1, "sit": 3, "squat": 4, "kneel": 10}
+
+
+class Hypotheses(eqx.Module):
+    """``K`` starting points of one person's fit, shared by all persons: the initial
+    ``global_orient`` ``(K, 3)`` and the initial body-pose variable ``(K, D)`` (a VPoser latent
+    or a 63-D axis-angle pose, as the prior's variable)."""
+
+    orient: Float[Array, "K 3"]
+    body: Float[Array, "K D"]
+
+    @property
+    def size(self) -> int:
+        return int(self.orient.shape[0])
+
+
+def _archetype_pose(name: str) -> np.ndarray:
+    from ._posegen import _ARCHE_DEG, euler_to_axis_angle
+
+    return euler_to_axis_angle(_ARCHE_DEG[_ARCHETYPE[name]]).reshape(63)
+
+
+def make_hypotheses(problem: FitProblem, k: int, dtype: Any = None) -> Hypotheses:
+    """The first ``k`` entries of :data:`HYPOTHESES` for ``problem`` (host-side, no ground
+    truth): the orientation ``R_x(π) · R_y(turn) · R_x(tilt)`` as axis-angle, and the pose as the
+    prior's variable: VPoser latents are the encoder means of the archetype poses (``sample:i``:
+    the ``i``-th of fixed draws from N(0, 0.5² I), seed 0), 63-D poses are the archetype itself
+    (``sample:i`` then decodes nothing and starts from the mean pose)."""
+    if not 1 <= k <= len(HYPOTHESES):
+        raise ValueError(f"hypotheses must be in 1..{len(HYPOTHESES)}, got {k}")
+    dt = problem.model.v_template.dtype if dtype is None else dtype
+    from scipy.spatial.transform import Rotation
+
+    base = Rotation.from_rotvec(_pi_about(0))
+    dim = problem.prior.dim
+    draws = np.random.default_rng(0).normal(size=(8, dim)) * 0.5
+    orients, bodies = [], []
+    for _, turn, tilt, pose in HYPOTHESES[:k]:
+        rot = base * Rotation.from_rotvec([0.0, turn, 0.0]) * Rotation.from_rotvec([tilt, 0, 0])
+        orients.append(rot.as_rotvec())
+        if pose == "mean":
+            body = np.zeros(dim)
+        elif pose.startswith("sample:"):
+            body = draws[int(pose[7:])] if problem.prior.kind == "vposer" else np.zeros(dim)
+        else:
+            aa = _archetype_pose(pose)
+            if problem.prior.kind == "vposer":
+                from .vposer import encode
+
+                mean, _ = encode(problem.prior.vposer, jnp.asarray(aa, dt))
+                body = np.asarray(mean, np.float64)
+            else:
+                body = aa
+        bodies.append(body)
+    return Hypotheses(
+        orient=jnp.asarray(np.stack(orients), dt), body=jnp.asarray(np.stack(bodies), dt)
+    )
+
+
 def _zeros_variables(problem: FitProblem, dtype: Any) -> FitVariables:
     m = problem.model
     z = lambda n: jnp.zeros((n,), dtype)  # noqa: E731
@@ -258,16 +373,34 @@ def _zeros_variables(problem: FitProblem, dtype: Any) -> FitVariables:
     )
 
 
-def _fit_one(
+# --------------------------------------------------------------------------------------------
+# One row: camera initialisation, camera stage, annealing stages
+# --------------------------------------------------------------------------------------------
+
+
+def _solve(fn: Any, y: Any, args: Any, steps: int, opts: FitOptions) -> tuple[Any, SolveStats]:
+    return minimize(fn, y, args, method=opts.method, max_steps=steps, history=opts.history,
+                    rtol=opts.rtol, window=opts.window)  # fmt: skip
+
+
+def _capped(st: SolveStats, steps: int) -> Array:
+    return ~st.converged & (st.num_steps >= steps)
+
+
+def _start_row(
     problem: FitProblem,
     schedule: StageWeights,
     data: FrameData,
     orient0: Float[Array, " 3"],
+    body0: Float[Array, " D"] | None,
     opts: FitOptions,
-) -> FitResult:
+) -> tuple[FitVariables, FrameData, tuple[Array, ...], Array]:
+    """Camera initialisation (depth from the torso in the hypothesis's pose) and the camera
+    stage (translation and global orientation on the four torso keypoints)."""
     dt = problem.model.v_template.dtype
     v = _zeros_variables(problem, dt)
-    # camera initialisation: model joints in the mean pose, torso edges (REFERENCE §6)
+    if body0 is not None:
+        v = eqx.tree_at(lambda t: t.body, v, body0.astype(dt))
     params, _ = body_params(problem, v)
     rest = forward_joints(problem.joints, params)  # zero orientation and translation
     j_mean = rest[problem.joint_map[:25]]
@@ -278,8 +411,6 @@ def _fit_one(
         v,
         (jnp.stack([0.0, 0.0, depth]).astype(dt), orient0.astype(dt)),
     )
-
-    # camera stage: translation and global orientation only
     w0 = stage(schedule, 0)
 
     def cam_fn(y, args):
@@ -287,88 +418,140 @@ def _fit_one(
         vv = eqx.tree_at(lambda q: (q.transl, q.global_orient), v, (t, go))
         return camera_objective(vv, data, w0, problem, rest)
 
-    (t, go), cs = minimize(
-        cam_fn,
-        (v.transl, v.global_orient),
-        None,
-        method=opts.method,
-        max_steps=opts.camera_iters,
-        history=opts.history,
-        rtol=opts.rtol,
-    )
+    (t, go), cs = _solve(cam_fn, (v.transl, v.global_orient), None, opts.camera_iters, opts)
     v = eqx.tree_at(lambda q: (q.transl, q.global_orient), v, (t, go))
+    cam = (cs.initial_value, cs.value, cs.num_steps, _capped(cs, opts.camera_iters))
+    return v, data, cam, depth
 
-    def solve(fn, v, args, steps):
-        return minimize(
-            fn, v, args, method=opts.method, max_steps=steps, history=opts.history, rtol=opts.rtol
-        )
 
-    def run_stages(v, weights, with_collision):
-        def plain(v, w):
-            fn = lambda y, args: objective(y, data, w, problem)  # noqa: E731
-            y, st = solve(fn, v, None, opts.max_iters)
-            return y, (st.initial_value, st.value, st.num_steps, st.aux, jnp.zeros((), bool))
+def _stage_range(
+    problem: FitProblem,
+    schedule: StageWeights,
+    data: FrameData,
+    v: FitVariables,
+    lo: int,
+    hi: int,
+    opts: FitOptions,
+) -> tuple[FitVariables, tuple[Any, ...] | None]:
+    """Annealing stages ``lo … hi−1`` of one row, each run until its relative loss change over
+    ``opts.window`` iterations is ≤ ``opts.rtol`` or its cap is spent. Returns the variables
+    and per stage ``(start, end, steps, terms, overflow, capped)`` (None for an empty range)."""
+    if hi <= lo:
+        return v, None
 
-        def colliding(v, w):
-            fn = lambda y, pm: objective(y, data, w, problem, True, pm)  # noqa: E731
-            iters = opts.max_iters if opts.collision_iters is None else opts.collision_iters
-            every = max(1, min(opts.collision_every, iters))
-            blocks = -(-iters // every)
-            coll = problem.collision
+    def plain(v, w):
+        fn = lambda y, args: objective(y, data, w, problem)  # noqa: E731
+        y, st = _solve(fn, v, None, opts.max_iters, opts)
+        capped = _capped(st, opts.max_iters)
+        return y, (st.initial_value, st.value, st.num_steps, st.aux, jnp.zeros((), bool), capped)
 
-            def detect(v):
-                params, _ = body_params(problem, v)
-                pairs, _, overflow = coll.detect(forward(problem.model, params).vertices)
-                pm = pair_mesh(problem.model, pairs, coll.max_vertices)
-                return pm, overflow | pm.overflow
+    def colliding(v, w):
+        fn = lambda y, pm: objective(y, data, w, problem, True, pm)  # noqa: E731
+        cap = opts.max_iters if opts.collision_iters is None else opts.collision_iters
+        every = max(1, min(opts.collision_every, cap))
+        blocks = -(-cap // every)
+        coll = problem.collision
 
-            def block(v, _):
-                pm, overflow = detect(v)
-                y, st = solve(fn, v, pm, every)
-                return y, (st.initial_value, st.value, st.num_steps, st.aux, overflow)
+        def detect(v):
+            params, _ = body_params(problem, v)
+            pairs, _, overflow = coll.detect(forward(problem.model, params).vertices)
+            pm = pair_mesh(problem.model, pairs, coll.max_vertices)
+            return pm, overflow | pm.overflow
 
-            y, (starts, vals, steps, aux, ovf) = jax.lax.scan(block, v, None, length=blocks)
-            last = jax.tree_util.tree_map(lambda x: x[-1], aux)
-            return y, (starts[0], vals[-1], jnp.sum(steps), last, jnp.any(ovf))
+        def block(v):
+            pm, overflow = detect(v)
+            y, st = _solve(fn, v, pm, every, opts)
+            return y, st, overflow
 
-        return jax.lax.scan(colliding if with_collision else plain, v, weights)
+        # blocks run while the last one stopped on its budget (the stage has not converged
+        # on its current pairs); the carry starts from zeros of the block's output structure
+        def cond(c):
+            k, done = c[1], c[2]
+            return (k < blocks) & ~done
 
-    n_stages = schedule.body.shape[0]
-    split = n_stages
+        def body(c):
+            y, k, _, start, _, steps, _, ovf = c
+            y, st, o = block(y)
+            start = jnp.where(k == 0, st.initial_value, start)
+            return (y, k + 1, st.converged, start, st.value, steps + st.num_steps, st.aux,
+                    ovf | o)  # fmt: skip
+
+        shapes = jax.eval_shape(block, v)[1]
+        zeros = lambda t: jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), t)  # noqa: E731
+        init = (v, jnp.array(0), jnp.array(False), zeros(shapes.initial_value),
+                zeros(shapes.value), zeros(shapes.num_steps), zeros(shapes.aux),
+                jnp.array(False))  # fmt: skip
+        y, _, done, start, end, steps, aux, ovf = jax.lax.while_loop(cond, body, init)
+        return y, (start, end, steps, aux, ovf, ~done)
+
+    split = hi
     if opts.use_collision and problem.collision is not None and opts.collision_start is not None:
-        split = min(opts.collision_start, n_stages)
+        split = min(max(opts.collision_start, lo), hi)
     outs = []
-    if split > 0:
-        v, o = run_stages(v, jax.tree_util.tree_map(lambda x: x[:split], schedule), False)
+    sub = lambda a, b: jax.tree_util.tree_map(lambda x: x[a:b], schedule)  # noqa: E731
+    if split > lo:
+        v, o = jax.lax.scan(plain, v, sub(lo, split))
         outs.append(o)
-    if split < n_stages:
-        v, o = run_stages(v, jax.tree_util.tree_map(lambda x: x[split:], schedule), True)
+    if split < hi:
+        v, o = jax.lax.scan(colliding, v, sub(split, hi))
         outs.append(o)
-    start, end, steps, terms, overflow = jax.tree_util.tree_map(
-        lambda *xs: jnp.concatenate(xs), *outs
-    )
+    return v, jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *outs)
 
+
+def _finish(
+    problem: FitProblem,
+    v: FitVariables,
+    cam: tuple[Array, ...],
+    stages: tuple[Any, ...],
+    depth: Array,
+    hypothesis: Array,
+    hyp_losses: Array,
+    hyp_prune: Array,
+) -> FitResult:
+    start, end, steps, terms, overflow, capped = stages
     params, pose63 = body_params(problem, v)
     out = forward(problem.model, params)
     if problem.collision is not None:
         n_coll = problem.collision.detect(out.vertices)[1]
     else:
         n_coll = jnp.zeros((), jnp.int32)
+    c0, c1, cn, cc = cam
     return FitResult(
         variables=v,
         body_pose=pose63,
         full_pose=out.full_pose,
         joints=out.joints,
         vertices=out.vertices,
-        stage_losses=jnp.concatenate([cs.value[None], end]),
-        stage_start=jnp.concatenate([cs.initial_value[None], start]),
-        stage_steps=jnp.concatenate([cs.num_steps[None], steps]),
+        stage_losses=jnp.concatenate([c1[None], end]),
+        stage_start=jnp.concatenate([c0[None], start]),
+        stage_steps=jnp.concatenate([cn[None], steps]),
+        stage_capped=jnp.concatenate([cc[None], capped]),
         terms=terms,
         loss=end[-1],
         init_depth=depth,
         collisions=n_coll,
         collision_overflow=jnp.any(overflow),
+        hypothesis=jnp.asarray(hypothesis, jnp.int32),
+        hypothesis_losses=hyp_losses,
+        hypothesis_prune_losses=hyp_prune,
     )
+
+
+def _fit_one(
+    problem: FitProblem,
+    schedule: StageWeights,
+    data: FrameData,
+    orient0: Float[Array, " 3"],
+    opts: FitOptions,
+    body0: Float[Array, " D"] | None = None,
+) -> FitResult:
+    """One row from one starting point (orientation; body variable, default the mean pose):
+    all stages, no search."""
+    v, data, cam, depth = _start_row(problem, schedule, data, orient0, body0, opts)
+    n = schedule.body.shape[0]
+    v, st = _stage_range(problem, schedule, data, v, 0, n, opts)
+    loss = st[1][-1]
+    return _finish(problem, v, cam, st, depth, jnp.zeros((), jnp.int32), loss[None], loss[None])
 
 
 @eqx.filter_jit
@@ -378,15 +561,99 @@ def fit_rows(
     data: FrameData,
     orient0: Float[Array, "R 3"],
     opts: FitOptions = FitOptions(),
+    body0: Float[Array, "R D"] | None = None,
 ) -> FitResult:
-    """Fit a batch of rows: ``vmap`` of the per-row procedure (camera init, camera stage, the
-    stages of ``schedule``). ``data`` and ``orient0`` carry a leading row axis; ``problem`` and
-    ``schedule`` are shared. Traced: all arrays (the schedule too, so weight sweeps reuse the
-    program); static: ``opts``, the model's counts and the number of stages. Rows are
-    independent and frozen once converged, so the batched result equals per-row fits."""
-    return jax.vmap(_fit_one, in_axes=(None, None, 0, 0, None))(
-        problem, schedule, data, orient0, opts
+    """Fit a batch of rows, one starting point each (``orient0``; ``body0``, default the mean
+    pose), without the hypothesis search:
+    ``vmap`` of the per-row procedure (camera init, camera stage, the stages of ``schedule``).
+    ``data`` and ``orient0`` carry a leading row axis; ``problem`` and ``schedule`` are shared.
+    Traced: all arrays (the schedule too, so weight sweeps reuse the program); static:
+    ``opts``, the model's counts and the number of stages. Rows are independent and frozen
+    once converged; the batched program can still differ from a one-row program in
+    floating-point round-off (XLA compiles each shape on its own), which :func:`fit` avoids by
+    always running the same shape (:func:`fit_persons`)."""
+    return jax.vmap(_fit_one, in_axes=(None, None, 0, 0, None, 0))(
+        problem, schedule, data, orient0, opts, body0
     )
+
+
+# --------------------------------------------------------------------------------------------
+# One person: K hypotheses, pruned to the best M, the lowest final loss wins
+# --------------------------------------------------------------------------------------------
+
+
+def _finite(x: Array) -> Array:
+    return jnp.where(jnp.isfinite(x), x, jnp.inf)
+
+
+def _fit_persons_flat(
+    problem: FitProblem,
+    schedule: StageWeights,
+    data: FrameData,
+    hyp: Hypotheses,
+    opts: FitOptions,
+) -> FitResult:
+    """Multi-hypothesis fits of ``P`` persons. Every (person, hypothesis) pair is a row; all
+    rows run the camera stage and the first ``opts.prune_after`` annealing stages (one
+    ``vmap`` over the ``P·K`` rows); per person the ``opts.keep`` rows with the lowest loss run
+    the remaining stages (``P·M`` rows); per person the row with the lowest final objective
+    wins (ties: the earlier hypothesis). No ground truth is used. The rows are one flat
+    ``vmap`` (a ``vmap`` of a ``vmap`` crashes XLA's CPU simplifier on this program)."""
+    k = hyp.size
+    p = data.focal_length.shape[0]
+    m = max(1, min(opts.keep, k))
+    n = schedule.body.shape[0]
+    cut = max(0, min(opts.prune_after, n - 1))
+    rows = lambda x: jnp.repeat(x, k, axis=0)  # noqa: E731  (person i → rows i·K … i·K+K−1)
+    d = jax.tree_util.tree_map(rows, data)
+    orient = jnp.tile(hyp.orient, (p, 1))
+    body = jnp.tile(hyp.body, (p, 1))
+    start = jax.vmap(_start_row, in_axes=(None, None, 0, 0, 0, None))
+    v, d, cam, depth = start(problem, schedule, d, orient, body, opts)
+    ranged = jax.vmap(
+        lambda dd, vv, lo, hi: _stage_range(problem, schedule, dd, vv, lo, hi, opts),
+        in_axes=(0, 0, None, None),
+    )
+    if cut > 0:
+        v, first = ranged(d, v, 0, cut)
+        at_prune = _finite(first[1][:, -1]).reshape(p, k)
+    else:
+        first = None
+        at_prune = _finite(cam[1]).reshape(p, k)
+    sel = jnp.argsort(at_prune, axis=1, stable=True)[:, :m]  # (P, M) hypothesis indices
+    flat = (jnp.arange(p)[:, None] * k + sel).reshape(-1)  # (P·M,) row indices
+    take = lambda t, i: jax.tree_util.tree_map(lambda x: x[i], t)  # noqa: E731
+    v, d = take(v, flat), take(d, flat)
+    v, rest = ranged(d, v, cut, n)
+    final = _finite(rest[1][:, -1]).reshape(p, m)
+    win = jnp.argmin(final, axis=1)  # (P,)
+    win_hyp = jnp.take_along_axis(sel, win[:, None], axis=1)[:, 0]
+    win_row = jnp.arange(p) * k + win_hyp  # into the P·K rows
+    win_kept = jnp.arange(p) * m + win  # into the P·M rows
+    if first is not None:
+        rest = jax.tree_util.tree_map(
+            lambda a, b: jnp.concatenate([a, b], axis=1), take(first, flat), rest
+        )
+    hyp_losses = jnp.full((p, k), jnp.inf, final.dtype).at[jnp.arange(p)[:, None], sel].set(final)
+    finish = jax.vmap(_finish, in_axes=(None, 0, 0, 0, 0, 0, 0, 0))
+    return finish(problem, take(v, win_kept), take(cam, win_row), take(rest, win_kept),
+                  depth[win_row], win_hyp, hyp_losses, at_prune)  # fmt: skip
+
+
+@eqx.filter_jit
+def fit_persons(
+    problem: FitProblem,
+    schedule: StageWeights,
+    data: FrameData,
+    hypotheses: Hypotheses,
+    opts: FitOptions = FitOptions(),
+) -> FitResult:
+    """Multi-hypothesis fits of ``P`` persons (:func:`_fit_persons_flat`), ``data`` with a
+    leading person axis, ``hypotheses`` shared. :func:`fit` calls it on fixed chunks of
+    ``opts.chunk`` persons, so every person runs the same compiled program whatever the
+    user's batch size. Static: ``opts``, ``P`` and the number of hypotheses; traced: the
+    rest."""
+    return _fit_persons_flat(problem, schedule, data, hypotheses, opts)
 
 
 def prepare_frames(
@@ -426,13 +693,24 @@ def _needs_flip(targets: np.ndarray, threshold: float) -> np.ndarray:
     return seen & (dist < threshold)
 
 
-def _shard(tree: Any, rows: int) -> Any:
-    n = jax.device_count()
-    if n <= 1 or rows % n:
-        return tree
-    mesh = Mesh(np.asarray(jax.devices()), ("batch",))
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    return jax.device_put(tree, sharding)
+def _sharded_call(
+    problem: FitProblem, schedule: StageWeights, data: FrameData, hyp: Hypotheses,
+    opts: FitOptions, devices: Sequence[Any],
+) -> FitResult:  # fmt: skip
+    """:func:`fit_persons` on ``len(devices) · opts.chunk`` persons, each device fitting its
+    own ``opts.chunk`` (``shard_map`` over a 1-D mesh named ``batch``): every person still runs
+    the one-chunk program."""
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    rep, dyn = PartitionSpec(), PartitionSpec("batch")
+    shared, static = eqx.partition((problem, schedule, hyp), eqx.is_array)
+
+    def local(shared: Any, d: FrameData) -> FitResult:
+        pr, sc, hy = eqx.combine(shared, static)
+        return fit_persons(pr, sc, d, hy, opts)
+
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=(rep, dyn), out_specs=dyn)
+    sharding = NamedSharding(mesh, dyn)
+    return sharded(shared, jax.device_put(data, sharding))
 
 
 def fit(
@@ -451,12 +729,21 @@ def fit(
     """Fit SMPL-X to the keypoints of ``P`` persons (numpy in, numpy out; no files).
 
     ``targets`` are the 118 / 135 SMPLify-X targets ``(x, y, confidence)`` per person
-    (:func:`jsmplx.openpose.keypoints_to_targets`), ``image_sizes`` ``(W, H)``. Rows are
-    grouped into batches of ``batch_size`` (padded, so one program serves every batch) and the
-    batch axis is sharded over all devices. Returns a dict of numpy arrays with a leading
-    person axis: the fitted variables, ``body_pose`` (63), ``full_pose``, ``joints``,
-    ``vertices``, ``stage_losses``, ``loss``, ``flipped`` and ``valid``.
+    (:func:`jsmplx.openpose.keypoints_to_targets`), ``image_sizes`` ``(W, H)``. Every person
+    gets ``options.hypotheses`` starting points (:data:`HYPOTHESES`), searched as described
+    in :func:`_fit_person`. Persons are fitted in chunks of ``options.chunk`` (padded with
+    copies), one compiled :func:`fit_persons` call per chunk, so a person's result does not
+    depend on ``batch_size`` (kept for the command line; it no longer changes the program),
+    on padding or on the other persons. With several local devices, ``devices × chunk``
+    persons go out per call, one chunk per device (``shard_map``), the last call padded.
+    Returns a dict of numpy arrays with a leading person axis: the fitted variables,
+    ``body_pose`` (63), ``full_pose``, ``joints``, ``vertices``, ``stage_losses``,
+    ``stage_steps``, ``stage_capped`` (the stage stopped on its cap, not its tolerance),
+    ``loss``, ``hypothesis`` (the winner's index), ``hypothesis_losses`` (final loss per
+    hypothesis, inf where pruned), ``hypothesis_prune_losses`` (loss of every hypothesis where
+    the search pruned), ``flipped`` (the winner faces away from the camera) and ``valid``.
     """
+    del batch_size
     targets = np.asarray(targets, np.float64)
     p = targets.shape[0]
     if problem is None:
@@ -467,56 +754,48 @@ def fit(
         schedule = default_schedule(model.v_template.dtype)
     options = options.for_schedule(schedule)
     dtype = np.dtype(model.v_template.dtype)
+    hyp = make_hypotheses(problem, options.hypotheses, dtype)
     sizes = np.broadcast_to(np.asarray(image_sizes, np.float64), (p, 2))
     focal = np.broadcast_to(np.asarray(focal_lengths, np.float64), (p,))
-    clean = np.where(np.isfinite(targets), targets, 0.0)
-    flip = _needs_flip(clean, options.flip_threshold)
-    rows = list(range(p)) + [i for i in range(p) if flip[i]]
-    orient = (
-        np.stack([initial_orientations(False)] * p + [initial_orientations(True)] * int(flip.sum()))
-        if p
-        else np.zeros((0, 3))
-    )
-    data, valid = prepare_frames(targets[rows], sizes[rows], focal[rows], dtype)
-    n = len(rows)
-    bs = batch_size or n
-    bs = max(1, bs)
+    data, valid = prepare_frames(targets, sizes, focal, dtype)
+    devices = jax.local_devices()
+    unit = max(1, options.chunk) * len(devices)
     chunks = []
-    for s in range(0, n, bs):
-        idx = np.arange(s, min(s + bs, n))
-        pad = np.concatenate([idx, np.full(bs - idx.size, idx[0])])
+    for s in range(0, p, unit):
+        idx = np.arange(s, min(s + unit, p))
+        pad = np.concatenate([idx, np.full(unit - idx.size, idx[0])])
         d = jax.tree_util.tree_map(lambda x, pad=pad: x[pad], data)
-        o = jnp.asarray(orient[pad], dtype)
-        d, o = _shard((d, o), bs)
-        res = fit_rows(problem, schedule, d, o, options)
+        if len(devices) > 1:
+            res = _sharded_call(problem, schedule, d, hyp, options, devices)
+        else:
+            res = fit_persons(problem, schedule, d, hyp, options)
         chunks.append(jax.tree_util.tree_map(lambda x, k=idx.size: np.asarray(x)[:k], res))
+    if not chunks:
+        raise ValueError("fit() needs at least one person")
     res = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *chunks)
-    keep = np.arange(p)
-    loss = np.where(np.isfinite(res.loss), res.loss, np.inf)
-    flipped = np.zeros(p, bool)
-    for k, i in enumerate(rows[p:], start=p):
-        if loss[k] < loss[i]:
-            keep[i] = k
-            flipped[i] = True
-    pick = lambda x: x[keep]  # noqa: E731
     out = {
-        f"var_{f.name}": pick(getattr(res.variables, f.name))
-        for f in dataclasses.fields(res.variables)
+        f"var_{f.name}": getattr(res.variables, f.name) for f in dataclasses.fields(res.variables)
     }
+    turned = np.array([abs(HYPOTHESES[int(h)][1]) > np.pi / 2 for h in res.hypothesis], bool)
     out.update(
-        body_pose=pick(res.body_pose),
-        full_pose=pick(res.full_pose),
-        joints=pick(res.joints),
-        vertices=pick(res.vertices),
-        stage_losses=pick(res.stage_losses),
-        stage_start=pick(res.stage_start),
-        stage_steps=pick(res.stage_steps),
-        terms={k: pick(v) for k, v in res.terms.items()},
-        loss=pick(res.loss),
-        init_depth=pick(res.init_depth),
-        collisions=pick(res.collisions),
-        collision_overflow=pick(res.collision_overflow),
-        flipped=flipped,
-        valid=valid[:p],
+        body_pose=res.body_pose,
+        full_pose=res.full_pose,
+        joints=res.joints,
+        vertices=res.vertices,
+        stage_losses=res.stage_losses,
+        stage_start=res.stage_start,
+        stage_steps=res.stage_steps,
+        stage_capped=res.stage_capped,
+        terms=res.terms,
+        loss=res.loss,
+        init_depth=res.init_depth,
+        collisions=res.collisions,
+        collision_overflow=res.collision_overflow,
+        hypothesis=res.hypothesis,
+        hypothesis_losses=res.hypothesis_losses,
+        hypothesis_prune_losses=res.hypothesis_prune_losses,
+        hypothesis_names=[HYPOTHESES[int(h)][0] for h in res.hypothesis],
+        flipped=turned,
+        valid=valid,
     )
     return out

@@ -439,6 +439,25 @@ def result_to_dict(
     return d
 
 
+def _fit_summary(result: PersonResult, summary: RunSummary) -> dict[str, Any]:
+    """The search and stop record of one person for ``summary.json`` (from the engine's
+    extras, where present): the winning hypothesis, every hypothesis's final loss (None where
+    pruned) and the stages that stopped on their cap; counts persons with a capped stage in
+    ``summary["fit"]["persons_with_capped_stages"]``."""
+    ex, out = result.extras, {}
+    if "hypothesis" in ex:
+        out["hypothesis"] = int(ex["hypothesis"])
+        out["hypothesis_name"] = str(ex.get("hypothesis_name", ""))
+        losses = np.asarray(ex.get("hypothesis_losses", []), np.float64).reshape(-1)
+        out["hypothesis_losses"] = [float(x) if np.isfinite(x) else None for x in losses]
+    if "stage_capped" in ex:
+        capped = np.asarray(ex["stage_capped"], bool).reshape(-1)
+        out["stages_capped"] = [int(i) for i in np.flatnonzero(capped)]
+        fit = summary.extra.setdefault("fit", {"persons_with_capped_stages": 0})
+        fit["persons_with_capped_stages"] += int(capped.any())
+    return out
+
+
 def _check_result(result: Any) -> str | None:
     """A reason why ``result`` must not be written, or ``None``."""
     if not isinstance(result, PersonResult):
@@ -713,6 +732,7 @@ def run_fit(
                                 "frame": row.frame,
                                 "person": row.person,
                                 "final_loss": float(res.loss[-1]) if len(res.loss) else None,
+                                **_fit_summary(res, summary),
                             }
                         )
                     person_done(row)

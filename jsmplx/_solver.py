@@ -45,6 +45,7 @@ __all__ = [
     "Method",
     "METHODS",
     "DEFAULT_METHOD",
+    "RESOLUTION_ULPS",
     "minimize",
 ]
 
@@ -59,6 +60,10 @@ METHODS: tuple[Method, ...] = (
 DEFAULT_METHOD: Method = "strong_wolfe_lbfgs"
 
 _BRACKET, _ZOOM, _FORCE = 0, 1, 2
+
+#: The relative-change test of :class:`StrongWolfeLBFGS` never uses a tolerance below this many
+#: machine epsilons of the loss's dtype (float32: 4.8e-7; float64: 8.9e-16).
+RESOLUTION_ULPS = 4.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -379,6 +384,7 @@ class _SWLBFGSState(eqx.Module):
     num_accepted_steps: Int[Array, ""]
     hessian_update_state: Any
     f_start: Any = None  # f(y0), set by the first step
+    f_window: Any = None  # f of the last ``window`` accepted iterates (ring buffer, +inf unset)
 
 
 class StrongWolfeLBFGS(optx.AbstractLBFGS):
@@ -390,10 +396,15 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
     is then reused for the L-BFGS update, so an accepted point costs no extra pass).
 
     Termination, checked on every accepted step (and on ``y0`` for the gradient test):
-    ``|f_k − f_{k−1}| ≤ rtol · max(|f_{k−1}|, |f_k|, 1)`` (relative loss change, as in the
-    reference's ``ftol``) or ``norm(∇f) ≤ atol`` (``norm`` defaults to the max-norm, the
-    reference's ``gtol``). ``optx.minimise(max_steps=...)`` counts function evaluations; wrap in
-    :class:`IterationBudget` to count L-BFGS iterations instead.
+    ``|f_k − f_{k−w}| ≤ tol · max(|f_{k−w}|, |f_k|, 1)`` (relative loss change over the last
+    ``w = window`` iterations, as in the reference's ``ftol``; ``w = 1`` compares consecutive
+    iterates) or ``norm(∇f) ≤ atol`` (``norm`` defaults to the max-norm, the reference's
+    ``gtol``). ``tol = max(rtol, RESOLUTION_ULPS · eps)`` with ``eps`` the machine epsilon of
+    the loss's dtype: a relative change below a few units of the loss's last place is round-off,
+    so the test never asks for one (in float32 an ``rtol`` of 1e-9 would only stop on a loss
+    that is bit-for-bit unchanged, which round-off decides). ``optx.minimise(max_steps=...)``
+    counts function evaluations; wrap in :class:`IterationBudget` to count L-BFGS iterations
+    instead.
     """
 
     rtol: float
@@ -404,6 +415,7 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
     search: optx.AbstractSearch
     history_length: int = eqx.field(static=True)
     verbose: Callable[..., None]
+    window: int = eqx.field(static=True, default=1)
 
     def __init__(
         self,
@@ -412,7 +424,11 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
         norm: Callable[[PyTree], Scalar] = optx.max_norm,
         history_length: int = 10,
         search: optx.AbstractSearch | None = None,
+        window: int = 1,
     ):
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self.window = window
         self.rtol = rtol
         self.atol = atol
         self.norm = norm
@@ -449,6 +465,7 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
             num_accepted_steps=jnp.array(0),
             hessian_update_state=hessian_update_state,
             f_start=f,
+            f_window=jnp.full((self.window,), jnp.inf, f_struct.dtype),
         )
 
     def step(
@@ -482,11 +499,16 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
                 y, state.y_eval, state.f_info, eval_info, state.hessian_update_state
             )
             descent_state = self.descent.query(state.y_eval, f_eval_info, descent_state)
-            f_prev = state.f_info.f
-            scale = jnp.maximum(jnp.maximum(jnp.abs(f_prev), jnp.abs(f_eval)), 1.0)
-            f_small = jnp.abs(f_eval - f_prev) <= self.rtol * scale
+            slot = state.num_accepted_steps % self.window
+            f_old = state.f_window[slot]  # f of the iterate ``window`` accepts ago (or +inf)
+            seen = jnp.isfinite(f_old)
+            f_old = jnp.where(seen, f_old, f_eval)
+            scale = jnp.maximum(jnp.maximum(jnp.abs(f_old), jnp.abs(f_eval)), 1.0)
+            tol = jnp.maximum(self.rtol, RESOLUTION_ULPS * jnp.finfo(f_eval.dtype).eps)
+            f_small = seen & (jnp.abs(f_eval - f_old) <= tol * scale)
             g_small = self.norm(grad_eval) <= self.atol
             terminate = jnp.where(state.first_step, g_small, f_small | g_small)
+            f_window = state.f_window.at[slot].set(f_eval)
             return (
                 state.y_eval,
                 f_eval_info,
@@ -494,6 +516,7 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
                 descent_state,
                 terminate,
                 hessian_update_state,
+                f_window,
             )
 
         def rejected(descent_state: Any) -> tuple:
@@ -504,9 +527,10 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
                 descent_state,
                 jnp.array(False),
                 state.hessian_update_state,
+                state.f_window,
             )
 
-        y, f_info, aux, descent_state, terminate, hessian_update_state = _filter_cond(
+        y, f_info, aux, descent_state, terminate, hessian_update_state, f_window = _filter_cond(
             accept, accepted, rejected, state.descent_state
         )
         y_descent, descent_result = self.descent.step(step_size, descent_state)
@@ -526,6 +550,7 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
             num_accepted_steps=state.num_accepted_steps + jnp.where(accept, 1, 0),
             hessian_update_state=hessian_update_state,
             f_start=jnp.where(state.first_step, f_eval, state.f_start),
+            f_window=f_window,
         )
         return y, new_state, aux
 
@@ -676,6 +701,7 @@ def minimize(
     history: int = 10,
     rtol: float = 1e-9,
     atol: float = 1e-9,
+    window: int = 1,
 ) -> tuple[PyTree[Array], SolveStats]:
     """Minimise ``fn(y, args)`` over a pytree ``y`` with a fixed iteration budget (one stage).
 
@@ -687,7 +713,9 @@ def minimize(
     Budget: at most ``max_steps`` accepted steps (L-BFGS iterations) and, for the optimistix
     methods, at most ``max_evals`` evaluations (default ``3 · max_steps + 20``); jaxopt runs
     ``maxiter=max_steps`` with its own per-iteration line-search cap. Stopping: relative loss
-    change ``≤ rtol`` or gradient max-norm ``≤ atol`` for ``strong_wolfe_lbfgs``; optimistix's
+    change ``≤ rtol`` over the last ``window`` iterations (never below
+    :data:`RESOLUTION_ULPS` machine epsilons of the loss) or gradient max-norm ``≤ atol`` for
+    ``strong_wolfe_lbfgs``; optimistix's
     Cauchy test (``|Δy| < atol + rtol|y|`` and ``|Δf| < atol + rtol|f|``) for ``optx_*``;
     gradient 2-norm ``≤ atol`` for jaxopt. The defaults suit the fit's losses (1e2–1e6) and
     poorly scaled variables: only the relative test normally fires.
@@ -702,7 +730,8 @@ def minimize(
     variables are then solved in float64).
 
     Traced: ``y0``, ``args``. Static (recompile on change): ``fn``, ``method``, ``max_steps``,
-    ``max_evals``, ``history``, ``rtol``, ``atol``. Safe under ``jax.jit`` and ``jax.vmap``
+    ``max_evals``, ``history``, ``rtol``, ``atol``, ``window``. Safe under ``jax.jit`` and
+    ``jax.vmap``
     (a row that has stopped is frozen while the others run, so ``vmap`` equals per-row solves).
     """
     has_aux = _has_aux(fn, y0, args)
@@ -734,7 +763,7 @@ def minimize(
     else:
         if method == "strong_wolfe_lbfgs":
             inner: optx.AbstractMinimiser = StrongWolfeLBFGS(
-                rtol=rtol, atol=atol, history_length=history
+                rtol=rtol, atol=atol, history_length=history, window=window
             )
         elif method == "optx_lbfgs":
             inner = optx.LBFGS(rtol=rtol, atol=atol, history_length=history)

@@ -1,14 +1,10 @@
-"""The fitting engine on the golden-format model: exactness under vmap and sharding, stage
-losses, NaN safety, the vertex-subset path, weights from the reference YAML keys."""
+"""The fitting engine on the golden-format model: exactness under vmap, stage losses, NaN
+safety, the hypotheses and the search, the vertex-subset path, weights from the reference YAML
+keys. Sharding, batch invariance and accuracy under the defaults: test_fit_synthetic.py."""
 
 from __future__ import annotations
 
 import json
-import os
-import pathlib
-import subprocess
-import sys
-import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +25,8 @@ from jsmplx._objective import (
 from jsmplx._rotations import rodrigues
 from jsmplx._subset import forward_joints, joints_model
 
-OPTS = FitOptions(max_iters=8, camera_iters=8, use_collision=False)
+# small budgets; fit() searches 2 hypotheses per person and keeps 1 after the first stage
+OPTS = FitOptions(max_iters=8, camera_iters=8, use_collision=False, hypotheses=2, keep=1)
 
 
 @pytest.fixture(scope="module")
@@ -100,17 +97,51 @@ def test_all_missing_keypoints_flagged_not_nan(model, batch):
     np.testing.assert_allclose(out["joints"][0], good["joints"][0], atol=1e-5)
 
 
-def test_orientation_flip_rows(model, batch):
-    b = batch.copy()
-    # squeeze the shoulders together: under 25 px, the flipped orientation is tried too
-    mid = (b[0, 2, :2] + b[0, 5, :2]) / 2
-    b[0, 2, :2] = mid - [5, 0]
-    b[0, 5, :2] = mid + [5, 0]
-    out = fit(model, b[:2], np.array([1000.0, 800.0]), prior=BodyPrior(kind="l2"), options=OPTS)
-    assert out["flipped"].shape == (2,) and not out["flipped"][1]
-    flip = rodrigues(jnp.asarray(initial_orientations(True)))
+def test_hypotheses_are_the_stated_rotations(model):
+    """Hypothesis 1 is the flip of supplementary §3 (π about the body's vertical axis), 2 and 3
+    tilt about the body's left-right axis, and the archetype poses enter as the prior's
+    variable (63-D under L2)."""
+    from jsmplx._fit import HYPOTHESES, make_hypotheses
+
+    problem = make_problem(model, BodyPrior(kind="l2"))
+    hyp = make_hypotheses(problem, len(HYPOTHESES))
     base = rodrigues(jnp.asarray(initial_orientations(False)))
-    np.testing.assert_allclose(base.T @ flip, np.diag([-1.0, 1.0, -1.0]), atol=1e-6)
+    rel = [np.asarray(base.T @ rodrigues(o)) for o in hyp.orient]
+    np.testing.assert_allclose(rel[0], np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(rel[1], np.diag([-1.0, 1.0, -1.0]), atol=1e-9)
+    np.testing.assert_allclose(rodrigues(hyp.orient[1]), rodrigues(initial_orientations(True)),
+                               atol=1e-9)  # fmt: skip
+    for i, sign in ((2, 1.0), (3, -1.0)):
+        c, s = np.cos(0.6), sign * np.sin(0.6)
+        np.testing.assert_allclose(rel[i], [[1, 0, 0], [0, c, -s], [0, s, c]], atol=1e-9)
+    for i, (_, _, _, pose) in enumerate(HYPOTHESES):
+        assert (np.abs(np.asarray(hyp.body[i])).max() > 0.1) == (
+            pose not in ("mean", "sample:0", "sample:1")
+        )
+    with pytest.raises(ValueError, match="hypotheses"):
+        make_hypotheses(problem, 0)
+
+
+def test_search_finds_a_body_seen_from_behind(model):
+    """Targets of a body facing away from the camera: the back hypothesis wins the search on
+    its final loss (no ground truth involved) and lands nearer the truth than the front one."""
+    rng = np.random.default_rng(4)
+    back = rodrigues(jnp.asarray(initial_orientations(True)))
+    p = jsmplx.SMPLXParams(
+        global_orient=jsmplx._rotations.matrix_to_axis_angle(back),
+        body_pose=jnp.asarray(rng.normal(size=63) * 0.1),
+        transl=jnp.asarray([0.1, -0.2, 12.0]),
+    )
+    j = jsmplx.forward(model, p).joints[openpose.model_joint_map("smplx")]
+    x = np.asarray(project(j, 5000.0, jnp.array([500.0, 400.0]), jnp.zeros(3)))
+    t = np.concatenate([x, np.ones((118, 1))], 1)[None]
+    opts = FitOptions(max_iters=30, camera_iters=30, use_collision=False, hypotheses=2, keep=2)
+    out = fit(model, t, np.array([1000.0, 800.0]), prior=BodyPrior(kind="l2"), options=opts)
+    losses = out["hypothesis_losses"][0]
+    assert out["hypothesis"][0] == 1 and out["flipped"][0], losses
+    assert losses[1] < losses[0] and out["loss"][0] == losses[1]
+    r = np.asarray(rodrigues(jnp.asarray(out["var_global_orient"][0])))
+    assert np.trace(np.asarray(back).T @ r) > 2.0  # within 60° of the true orientation
 
 
 def test_subset_path_equals_full_forward(golden):
@@ -147,7 +178,8 @@ def test_schedule_from_reference_yaml_keys():
         "shape_weights": [100.0, 50.0, 10.0, 5.0, 5.0],
         "expr_weights": [100.0, 50.0, 10.0, 5.0, 5.0],
         "hand_pose_prior_weights": [404.0, 404.0, 57.4, 4.78, 4.78],
-        "jaw_pose_prior_weights": [[4040.0, 40400.0, 40400.0]] * 2 + [[574.0, 5740.0, 5740.0]]
+        "jaw_pose_prior_weights": [[4040.0, 40400.0, 40400.0]] * 2
+        + [[574.0, 5740.0, 5740.0]]
         + [[47.8, 478.0, 478.0]] * 2,
         "hand_joints_weights": [0.0, 0.0, 0.0, 0.1, 2.0],
         "face_joints_weights": [0.0, 0.0, 0.0, 0.0, 2.0],
@@ -157,48 +189,6 @@ def test_schedule_from_reference_yaml_keys():
     b = default_schedule()
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(x, y)
-
-
-_SHARD_SCRIPT = textwrap.dedent(
-    """
-    import json, sys, numpy as np, jax, jax.numpy as jnp
-    jax.config.update("jax_enable_x64", True)  # equal up to round-off: compare in float64
-    import jsmplx
-    from jsmplx._fit import FitOptions, fit_rows, initial_orientations, prepare_frames
-    from jsmplx._objective import BodyPrior, default_schedule, make_problem
-    assert jax.device_count() == 2, jax.devices()
-    golden, tfile = sys.argv[1], sys.argv[2]
-    meta = json.load(open(golden + "/smplx_cases.json"))
-    m = jsmplx.load_model(golden + "/model.npz", vertex_ids=meta["vertex_ids"], dtype=jnp.float64)
-    t = np.load(tfile)
-    problem = make_problem(m, BodyPrior(kind="l2"))
-    data, _ = prepare_frames(t, np.tile([1000.0, 800.0], (2, 1)), dtype=np.float64)
-    orient = jnp.asarray(np.tile(initial_orientations(False), (2, 1)))
-    opts = FitOptions(max_iters=4, camera_iters=4, use_collision=False)
-    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("batch",))
-    sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-    ds, os_ = jax.device_put((data, orient), sh)
-    a = fit_rows(problem, default_schedule(), ds, os_, opts)
-    assert len(a.joints.sharding.device_set) == 2
-    one = jax.devices()[0]
-    b = fit_rows(problem, default_schedule(), jax.device_put(data, one),
-                 jax.device_put(orient, one), opts)  # fmt: skip
-    print(json.dumps(float(np.abs(np.asarray(a.joints) - np.asarray(b.joints)).max())))
-    """
-)
-
-
-def test_sharded_over_two_host_devices_equals_unsharded(model, batch, golden, tmp_path):
-    tfile = tmp_path / "t.npy"
-    np.save(tfile, batch[:2])
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    proc = subprocess.run(
-        [sys.executable, "-c", _SHARD_SCRIPT, str(golden), str(tfile)],
-        capture_output=True, text=True, env=env, timeout=600,
-        cwd=pathlib.Path(__file__).resolve().parents[1],
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert float(proc.stdout.strip().splitlines()[-1]) <= 1e-9
 
 
 def test_pair_mesh_penalty_equals_full_mesh_penalty(model):
