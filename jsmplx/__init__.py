@@ -14,11 +14,15 @@ from ._camera import estimate_depth as estimate_depth
 from ._camera import project as project
 from ._config import FitConfig as FitConfig
 from ._config import load_config as load_config
+from ._fit import HYPOTHESES as HYPOTHESES
 from ._fit import FitOptions as FitOptions
 from ._fit import FitResult as FitResult
+from ._fit import Hypotheses as Hypotheses
 from ._fit import SelfCollision as SelfCollision
 from ._fit import fit as fit
+from ._fit import fit_persons as fit_persons
 from ._fit import fit_rows as fit_rows
+from ._fit import make_hypotheses as make_hypotheses
 from ._fit import prepare_frames as prepare_frames
 from ._fit import self_collision as self_collision
 from ._forward import SMPLXOutput as SMPLXOutput

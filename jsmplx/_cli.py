@@ -140,7 +140,7 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="cap on the L-BFGS iterations of each stage (default: 400; collision stages: 120)",
+        help="cap on the L-BFGS iterations of each stage (default: 200; collision stages: 60)",
     )
     g.add_argument(
         "--hypotheses",
@@ -156,7 +156,7 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
         default=None,
         metavar="RTOL",
         help="a stage ends when its relative loss change over 5 iterations is below this "
-        "(default: 1e-6; --maxiters caps it)",
+        "(default: 1e-5; --maxiters caps it)",
     )
     g.add_argument(
         "--num-pca-comps",

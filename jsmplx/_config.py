@@ -102,10 +102,10 @@ class FitConfig:
     optim_type: str = "lbfgsls"
     lr: float = 1.0
     # caps per stage (a safety net: stages stop when the loss stops changing, see ftol)
-    maxiters: int = 400
-    collision_maxiters: int = 120
+    maxiters: int = 200
+    collision_maxiters: int = 60
     # relative loss change over 5 iterations that ends a stage (floored at float resolution)
-    ftol: float = 1e-6
+    ftol: float = 1e-5
     gtol: float = 1e-9
     # Multi-hypothesis search (starting points per person, kept after the first stage).
     hypotheses: int = 8

@@ -77,7 +77,9 @@ class FitOptions:
       says where one was hit. Defaults measured in ``benchmarks/RESULTS.md`` ("Hypotheses").
     - Search: ``hypotheses`` starting points per person (the first K of :data:`HYPOTHESES`),
       the ``keep`` lowest-loss ones continue after ``prune_after`` annealing stages (0: after
-      the camera stage). ``chunk`` persons form one compiled unit of work.
+      the camera stage; the default 3 prunes before the costly collision stages: the loss
+      after stage 1 did not predict the final winner, the loss after stage 3 did, see
+      ``benchmarks/RESULTS.md``). ``chunk`` persons form one compiled unit of work.
     - ``method``: one of :data:`jsmplx._solver.METHODS`; ``history``: the L-BFGS memory.
     - ``flip_threshold``: used by the row-level sweep (:mod:`jsmplx._sweep`) only: 2D
       shoulder distance (px) under which its flipped row is added.
@@ -88,12 +90,12 @@ class FitOptions:
       each detection); a collision stage ends after a block whose solve met the tolerance.
     """
 
-    max_iters: int = 400
-    collision_iters: int | None = 120
+    max_iters: int = 200
+    collision_iters: int | None = 60
     camera_iters: int = 100
     method: str = DEFAULT_METHOD
     history: int = 10
-    rtol: float = 1e-6
+    rtol: float = 1e-5
     window: int = 5
     flip_threshold: float = 25.0
     use_collision: bool = True
@@ -101,7 +103,7 @@ class FitOptions:
     collision_every: int = 30
     hypotheses: int = 8
     keep: int = 2
-    prune_after: int = 1
+    prune_after: int = 3
     chunk: int = 4
 
     def for_schedule(self, schedule: StageWeights) -> FitOptions:
@@ -708,7 +710,7 @@ def _sharded_call(
         pr, sc, hy = eqx.combine(shared, static)
         return fit_persons(pr, sc, d, hy, opts)
 
-    sharded = jax.shard_map(local, mesh=mesh, in_specs=(rep, dyn), out_specs=dyn)
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=(rep, dyn), out_specs=dyn, check_vma=False)
     sharding = NamedSharding(mesh, dyn)
     return sharded(shared, jax.device_put(data, sharding))
 

@@ -252,3 +252,23 @@ def test_camera_objective_rigid_root_equals_full_forward(model):
         np.testing.assert_allclose(fast, full, rtol=1e-10)
         for a, b in zip(g_fast, g_full, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-8 * float(np.abs(b).max()))
+
+
+def test_summary_records_the_search_and_the_capped_stages():
+    """summary.json per person: the winner, every hypothesis's final loss (None where pruned),
+    the capped stages; and the count of persons with a capped stage."""
+    from jsmplx._pipeline import PersonResult, RunSummary, _fit_summary
+
+    z = np.zeros(3)
+    summary = RunSummary()
+    entries = []
+    for capped in ([False, True, False], [False, False, False], [True, False, True]):
+        extras = {"hypothesis": 2, "hypothesis_name": "front, tilt +0.6",
+                  "hypothesis_losses": np.array([5.0, np.inf, 3.0]),
+                  "stage_capped": np.array(capped)}  # fmt: skip
+        res = PersonResult(*([z] * 16), focal_length=5000.0, extras=extras)
+        entries.append(_fit_summary(res, summary))
+    assert entries[0] == {"hypothesis": 2, "hypothesis_name": "front, tilt +0.6",
+                          "hypothesis_losses": [5.0, None, 3.0], "stages_capped": [1]}  # fmt: skip
+    assert entries[2]["stages_capped"] == [0, 2]
+    assert summary.to_json()["fit"] == {"persons_with_capped_stages": 2}

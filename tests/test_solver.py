@@ -380,3 +380,48 @@ def test_second_call_does_not_retrace() -> None:
     n = len(traces)
     minimize(f, jnp.ones(3), jnp.array([2.0, 3.0, 4.0]))
     assert len(traces) == n
+
+
+# ---------------------------------------------------------------------------------------------
+# Stop rule: relative change over a window, floored at the loss's resolution
+# ---------------------------------------------------------------------------------------------
+
+
+def _value_after(fn, y0, k: int) -> float:
+    """f after exactly k L-BFGS iterations (the budget only truncates the same iterates; a
+    window longer than the run disables the loss test)."""
+    _, st = minimize(fn, y0, max_steps=k, rtol=0.0, atol=-1.0, window=k + 1)
+    assert int(st.num_steps) == k
+    return float(st.value)
+
+
+def _rel(a: float, b: float) -> float:
+    return abs(a - b) / max(abs(a), abs(b), 1.0)
+
+
+def test_stop_is_the_first_flat_window_at_float32_resolution() -> None:
+    """A float32 loss with an rtol below its resolution (1e-12): the solve stops at the first
+    iteration k with |f_k − f_{k−w}| ≤ 4 eps₃₂ · max(|f|, 1) (RESOLUTION_ULPS); the oracle is
+    the same iterates truncated by the budget (the stop test does not change them)."""
+    from jsmplx._solver import RESOLUTION_ULPS
+
+    rtol, window = 1e-12, 2
+    tol = RESOLUTION_ULPS * float(jnp.finfo(jnp.float32).eps)
+
+    def fn(y, args=None):
+        return 10.0 * rosenbrock(y.astype(jnp.float32)) + 3.0
+
+    y0 = rosen_start(2)
+    _, st = minimize(fn, y0, max_steps=500, rtol=rtol, atol=-1.0, window=window)
+    k = int(st.num_steps)
+    assert bool(st.converged) and window <= k < 500, k
+    assert _rel(_value_after(fn, y0, k), _value_after(fn, y0, k - window)) <= tol
+    if k - 1 >= window:
+        assert _rel(_value_after(fn, y0, k - 1), _value_after(fn, y0, k - 1 - window)) > tol
+
+
+def test_constant_loss_stops_after_exactly_one_window() -> None:
+    for window in (1, 4):
+        _, st = minimize(lambda y, a: jnp.sum(0.0 * y) + 5.0, jnp.ones(3), max_steps=50,
+                         rtol=1e-9, atol=-1.0, window=window)  # fmt: skip
+        assert bool(st.converged) and int(st.num_steps) == window

@@ -1,0 +1,239 @@
+"""Accuracy and cost of the multi-hypothesis fit: evaluation set, hard poses, K, rtol, time.
+
+Body PA-MPJPE (mm, similarity-aligned on the 22 body joints) of `jsmplx.fit` in float32 with the
+demo VPoser, on
+
+- the fixed synthetic evaluation set (seed 0), exact and noisy 2D;
+- a hard-pose subset built here: deep squat, kneeling, sitting, crossed arms, crossed legs and a
+  side view (walk turned 90°), each at f = 5000 px and f = 1000 px, exact 2D, 640×640;
+
+with the defaults (collision on), then with the collision term off against the number of
+hypotheses K and the stop tolerance rtol. The baseline in the same tables is the mean pose (no
+fit). Time per person of a compiled ``fit`` call at B persons, with and without collision,
+after a warm-up call (so without compilation), with the load average of the machine.
+
+    python -m benchmarks.hypotheses [--quick] [--frames 12] [--ks 1,4,8] [--rtols 1e-5,1e-6]
+                                    [--time-batch 64] [--no-write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+import jsmplx
+from jsmplx import evaluate, openpose
+
+from ._common import append_results, command_line
+from .fit import demo_prior, eval_set, procedural_model
+
+# joint index of the 21 body joints of the body pose (SMPL-X order, pelvis excluded)
+_JOINTS = ("left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle",
+           "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar",
+           "right_collar", "head", "left_shoulder", "right_shoulder", "left_elbow",
+           "right_elbow", "left_wrist", "right_wrist")  # fmt: skip
+
+#: Hard poses: per-joint intrinsic ZYX Euler angles (degrees, x y z in each joint's frame),
+#: the body's turn about the vertical (yaw) and its pitch, degrees.
+HARD_POSES: dict[str, tuple[dict[str, tuple[float, float, float]], float, float]] = {
+    "deep squat": ({"left_hip": (-110, -10, 25), "right_hip": (-110, 10, -25),
+                    "left_knee": (130, 0, 0), "right_knee": (130, 0, 0), "spine1": (30, 0, 0),
+                    "spine2": (10, 0, 0), "left_shoulder": (0, -75, -20),
+                    "right_shoulder": (0, 75, 20)}, 20, 5),
+    "kneeling": ({"left_hip": (-5, 0, 5), "right_hip": (-5, 0, -5), "left_knee": (100, 0, 0),
+                  "right_knee": (100, 0, 0), "left_ankle": (40, 0, 0),
+                  "right_ankle": (40, 0, 0), "left_shoulder": (0, 0, -70),
+                  "right_shoulder": (0, 0, 70)}, -25, 0),
+    "sitting": ({"left_hip": (-85, 0, 10), "right_hip": (-85, 0, -10),
+                 "left_knee": (85, 0, 0), "right_knee": (95, 0, 0),
+                 "left_shoulder": (0, -30, -60), "right_shoulder": (0, 30, 60),
+                 "left_elbow": (0, -70, 0), "right_elbow": (0, 70, 0)}, 35, 0),
+    "crossed arms": ({"left_shoulder": (0, -55, -55), "right_shoulder": (0, 55, 55),
+                      "left_elbow": (0, -125, 0), "right_elbow": (0, 125, 0),
+                      "neck": (10, 0, 0)}, -15, 0),
+    "crossed legs": ({"left_hip": (-5, 0, -18), "right_hip": (5, 0, 18),
+                      "left_shoulder": (0, 0, -70), "right_shoulder": (0, 0, 70),
+                      "left_knee": (10, 0, 0)}, 10, 0),
+    "side view (walk)": ({"left_hip": (-30, 0, 3), "right_hip": (20, 0, -3),
+                          "right_knee": (40, 0, 0), "left_knee": (10, 0, 0),
+                          "left_shoulder": (0, 30, -75), "right_shoulder": (0, -30, 75),
+                          "left_elbow": (0, -30, 0), "right_elbow": (0, 30, 0)}, 90, 0),
+}  # fmt: skip
+
+
+def hard_frames(model: Any, focals: tuple[float, ...] = (5000.0, 1000.0)) -> dict[str, Any]:
+    """Exact 2D targets (118), image sizes, focal lengths, true joints and names of the hard
+    poses, the body filling 70 % of a 640-px image height."""
+    jmap = openpose.model_joint_map("smplx")
+    out: dict[str, list] = {"targets": [], "sizes": [], "focal": [], "joints": [], "names": []}
+    for f in focals:
+        for name, (pose, yaw, pitch) in HARD_POSES.items():
+            euler = np.zeros((21, 3))
+            for joint, xyz in pose.items():
+                euler[_JOINTS.index(joint)] = xyz
+            aa = Rotation.from_euler("ZYX", euler[:, ::-1], degrees=True).as_rotvec()
+            rot = (Rotation.from_rotvec([np.pi, 0, 0]) * Rotation.from_euler("y", yaw, degrees=True)
+                   * Rotation.from_euler("x", pitch, degrees=True))  # fmt: skip
+            p = jsmplx.SMPLXParams(global_orient=jnp.asarray(rot.as_rotvec(), jnp.float32),
+                                   body_pose=jnp.asarray(aa.reshape(63), jnp.float32))  # fmt: skip
+            j = np.asarray(jsmplx.forward(model, p).joints, np.float64)
+            j = j - 0.5 * (j.max(0) + j.min(0)) + [0.0, 0.0, f * 1.7 / (0.7 * 640)]
+            x = jsmplx.project(jnp.asarray(j[np.maximum(jmap, 0)]), f, jnp.array([320.0, 320.0]),
+                               jnp.zeros(3))  # fmt: skip
+            out["targets"].append(np.c_[np.asarray(x), (jmap >= 0).astype(float)])
+            out["sizes"].append([640.0, 640.0])
+            out["focal"].append(f)
+            out["joints"].append(j[:22])
+            out["names"].append(f"{name}, f {f:.0f}")
+    return {k: (v if k == "names" else np.asarray(v)) for k, v in out.items()}
+
+
+def _project_error(out: dict[str, Any], targets: np.ndarray, sizes: np.ndarray,
+                   focal: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Median 2D body (BODY_25 targets) reprojection error per person, px."""
+    jmap = openpose.model_joint_map("smplx")
+    px = []
+    for i in range(len(targets)):
+        x = jsmplx.project(jnp.asarray(out["joints"][i][jmap]), focal[i],
+                           jnp.asarray(sizes[i] / 2), jnp.zeros(3))  # fmt: skip
+        r = np.linalg.norm(np.asarray(x) - targets[i, :, :2], axis=-1)[:25]
+        seen = targets[i, :25, 2] > 0
+        px.append(float(np.median(r[seen])))
+    return np.asarray(px)
+
+
+def run(model: Any, prior: Any, sets: dict[str, tuple], opts: Any) -> dict[str, Any]:
+    """Fit every set with ``opts``; per set the per-frame errors (mm), reprojection (px),
+    winners, capped-stage counts and the wall time (the first set's includes compilation)."""
+    res = {}
+    for name, (t, sizes, focal, gt) in sets.items():
+        t0 = time.perf_counter()
+        out = jsmplx.fit(model, t, sizes, prior=prior, focal_lengths=focal, options=opts)
+        secs = time.perf_counter() - t0
+        err = evaluate.pa_mpjpe(out["joints"][:, :22], gt) * 1000
+        res[name] = dict(err=err, px=_project_error(out, t, sizes, focal), secs=secs,
+                         hyp=out["hypothesis"], capped=out["stage_capped"].any(1),
+                         steps=out["stage_steps"].mean(0))  # fmt: skip
+        print(f"  {name}: mean {err.mean():.1f} median {np.median(err):.1f} max {err.max():.1f} "
+              f"mm, {secs:.0f} s", flush=True)  # fmt: skip
+    return res
+
+
+def _cells(r: dict[str, Any]) -> str:
+    e = r["err"]
+    return f"{e.mean():.1f} / {np.median(e):.1f} / {e.max():.1f}"
+
+
+def time_per_person(model: Any, prior: Any, es: Any, b: int, opts: Any) -> float:
+    """Seconds per person of a compiled ``fit`` of ``b`` persons (exact 2D of the evaluation
+    set tiled to ``b``; a warm-up call on one chunk first)."""
+    idx = np.arange(b) % len(es)
+    t, sizes, focal = es.targets_exact[idx], es.image_sizes[idx], es.focal_lengths[idx]
+    kw = dict(prior=prior, options=opts)
+    jsmplx.fit(model, t[: opts.chunk], sizes[: opts.chunk], focal_lengths=focal[: opts.chunk], **kw)
+    t0 = time.perf_counter()
+    jsmplx.fit(model, t, sizes, focal_lengths=focal, **kw)
+    return (time.perf_counter() - t0) / b
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--quick", action="store_true",
+                    help="4 evaluation frames, the f = 5000 hard poses, K = 1 and the default, "
+                    "B = 8 timing")  # fmt: skip
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--ks", default="1,4,8")
+    ap.add_argument("--rtols", default="1e-5")
+    ap.add_argument("--time-batch", type=int, default=64)
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+    d = jsmplx.FitOptions()
+    ks = [int(k) for k in args.ks.split(",") if k]
+    rtols = [float(r) for r in args.rtols.split(",") if r]
+    n, tb = args.frames, args.time_batch
+    if args.quick:
+        n, ks, rtols, tb = 4, [1, d.hypotheses], [], 8
+    t_start = time.perf_counter()
+    model = procedural_model()
+    prior = demo_prior()
+    es = eval_set(n)
+    hard = hard_frames(model, (5000.0,) if args.quick else (5000.0, 1000.0))
+    gt = es.joints[:, :22]
+    sets = {
+        "evaluation set, exact 2D": (es.targets_exact, es.image_sizes, es.focal_lengths, gt),
+        "evaluation set, noisy 2D": (es.targets_noisy, es.image_sizes, es.focal_lengths, gt),
+        "hard poses, exact 2D": (hard["targets"], hard["sizes"], hard["focal"], hard["joints"]),
+    }
+    rest = np.asarray(jsmplx.forward(model, jsmplx.SMPLXParams()).joints)[:22]
+    base = {k: evaluate.pa_mpjpe(np.broadcast_to(rest, v[3].shape), v[3]) * 1000
+            for k, v in sets.items()}  # fmt: skip
+
+    print("defaults (collision on)", flush=True)
+    default = run(model, prior, sets, d)
+    lines = ["| set | mean pose (baseline): mean / median / max | jsmplx defaults: mean / "
+             "median / max | median reprojection (px) | persons with a capped stage |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for k, r in default.items():
+        b = base[k]
+        lines.append(f"| {k} | {b.mean():.1f} / {np.median(b):.1f} / {b.max():.1f} | "
+                     f"{_cells(r)} | {np.median(r['px']):.2f} | "
+                     f"{int(r['capped'].sum())} of {len(r['err'])} |")  # fmt: skip
+    per_frame = ["| hard pose | mean pose | defaults | winning hypothesis |", "|---|---|---|---|"]
+    r = default["hard poses, exact 2D"]
+    for i, name in enumerate(hard["names"]):
+        per_frame.append(f"| {name} | {base['hard poses, exact 2D'][i]:.0f} | {r['err'][i]:.1f} | "
+                         f"{jsmplx.HYPOTHESES[int(r['hyp'][i])][0]} |")  # fmt: skip
+
+    sweep = ["| collision off | " + " | ".join(sets) + " | s / person (this run, B = "
+             f"{n}) |", "|---|" + "---|" * (len(sets) + 1)]  # fmt: skip
+    configs = [(f"K = {k}" + (" (default)" if k == d.hypotheses else ""),
+                jsmplx.FitOptions(use_collision=False, hypotheses=k, keep=min(d.keep, k)))
+               for k in ks]  # fmt: skip
+    configs += [(f"K = {d.hypotheses}, rtol = {r:g}",
+                 jsmplx.FitOptions(use_collision=False, rtol=r)) for r in rtols]  # fmt: skip
+    for label, opts in configs:
+        print(label, flush=True)
+        rr = run(model, prior, sets, opts)
+        secs = rr["evaluation set, noisy 2D"]["secs"] / n  # compiled by the exact set's call
+        sweep.append(f"| {label} | " + " | ".join(_cells(x) for x in rr.values())
+                     + f" | {secs:.2f} |")  # fmt: skip
+
+    print(f"time at B = {tb}", flush=True)
+    t_on = time_per_person(model, prior, es, tb, d)
+    t_off = time_per_person(model, prior, es, tb, jsmplx.FitOptions(use_collision=False))
+    load = os.getloadavg()
+    elapsed = time.perf_counter() - t_start
+    body = (
+        f"Procedural body, float32, demo VPoser. Evaluation set: {n} frames (seed 0; focal "
+        f"lengths {sorted(set(es.focal_lengths.tolist()))} px); hard poses: "
+        f"{len(hard['names'])} frames built by `benchmarks/hypotheses.py`. Defaults: "
+        f"K = {d.hypotheses} hypotheses, the best {d.keep} kept after stage {d.prune_after}, "
+        f"rtol {d.rtol:g} over {d.window} iterations, caps {d.max_iters} / "
+        f"{d.collision_iters} (collision stages) / {d.camera_iters} (camera), chunks of "
+        f"{d.chunk} persons. Body PA-MPJPE in mm, mean / median / max over the frames; the "
+        "mean pose (no fit) is the baseline.\n\n"
+        + "\n".join(lines)
+        + "\n\nPer hard pose (mm):\n\n"
+        + "\n".join(per_frame)
+        + "\n\nCollision off, against K and rtol (mean / median / max, mm):\n\n"
+        + "\n".join(sweep)
+        + f"\n\nTime per person of a compiled `jsmplx.fit` at B = {tb} (exact 2D of the "
+        f"evaluation set, tiled): {t_on:.3f} s with collision, {t_off:.3f} s without. Load "
+        f"average during the run {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on "
+        f"{os.cpu_count()} cores (other jobs shared the CPU: timings are upper bounds).\n\n"
+        f"Wall time of this benchmark: {elapsed:.0f} s."
+    )
+    print(body)
+    if not args.no_write:
+        append_results("Hypotheses: accuracy against K and rtol, hard poses, time per person",
+                       body, command_line("hypotheses", argv))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
