@@ -1,11 +1,13 @@
 """Fitting throughput: frames/s against batch size, with and without the collision term.
 
 The whole SMPLify-X procedure (camera initialisation, camera stage, five stages) is one compiled
-``fit_rows`` program per batch size, on the procedural body of official size (10,456 vertices,
-20,908 faces) in float32 with the shipped demo VPoser, fed exact 2D targets of the fixed
-synthetic evaluation set. For every batch size ``B`` we record the compile (first call) time,
-the best wall time of a compiled call, frames/s and, beside the speed, the accuracy of those
-fits (v2v and PA-MPJPE, mm, similarity-aligned). The baseline, measured in the same run, is the
+``fit_rows`` program per batch size (one starting point per row, no hypothesis search: the cost
+per person of ``jsmplx.fit`` with its search is measured by ``benchmarks.hypotheses``), on the
+procedural body of official size (10,456 vertices, 20,908 faces) in float32 with the shipped
+demo VPoser, fed exact 2D targets of the fixed synthetic evaluation set. For every batch size
+``B`` we record the compile (first call) time, the best wall time of a compiled call, frames/s
+and, beside the speed, the accuracy of those fits (v2v and PA-MPJPE, mm, similarity-aligned).
+The baseline, measured in the same run, is the
 B = 1 program called once per frame (a sequential loop): its frames/s is ``1 / t(B=1)``.
 Two-device scaling runs in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``
 (the rows sharded over two host devices vs the same rows on one). A PNG of frames/s against B

@@ -142,6 +142,48 @@ def time_per_person(model: Any, prior: Any, es: Any, b: int, opts: Any) -> float
     return (time.perf_counter() - t0) / b
 
 
+def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts: Any) -> str:
+    """Every one of the first ``k`` hypotheses of every frame as its own row (``fit_rows``, no
+    search, collision off); then, offline, the search of every (K, M, pruning stage): prune to
+    the M lowest losses after that stage, the lowest final loss wins. Rows are independent, so
+    this equals running each search (up to round-off). Returns a markdown table."""
+    import jax
+
+    problem = jsmplx.make_problem(model, prior)
+    hyp = jsmplx.make_hypotheses(problem, k)
+    sched = jsmplx.default_schedule(jnp.float32)
+    errs, losses = [], []
+    for t, sizes, focal, gt in sets.values():
+        p = len(t)
+        rep = lambda x: np.repeat(np.asarray(x), k, axis=0)  # noqa: E731
+        data, _ = jsmplx.prepare_frames(rep(t), rep(sizes), rep(focal), np.float32)
+        res = jsmplx.fit_rows(problem, sched, data, jnp.tile(hyp.orient, (p, 1)),
+                              opts.for_schedule(sched), jnp.tile(hyp.body, (p, 1)))  # fmt: skip
+        res = jax.block_until_ready(res)
+        errs.append(
+            (evaluate.pa_mpjpe(np.asarray(res.joints)[:, :22], rep(gt)) * 1000).reshape(p, k)
+        )
+        losses.append(np.asarray(res.stage_losses).reshape(p, k, -1))
+    lines = ["| K | kept M | pruned after | " + " | ".join(sets) + " |",
+             "|---|---|---|" + "---|" * len(sets)]  # fmt: skip
+    for kk in sorted({1, 4, 8, k}):
+        for m, j in [(kk, None)] + [(m, j) for j in (1, 3) for m in (1, 2) if m < kk]:
+            cells = []
+            for e, sl in zip(errs, losses, strict=True):
+                at = sl[:, :kk, -1 if j is None else j]
+                sel = np.argsort(at, 1, kind="stable")[:, :m]
+                win = np.take_along_axis(sel, np.argmin(np.take_along_axis(
+                    sl[:, :kk, -1], sel, 1), 1)[:, None], 1)[:, 0]  # fmt: skip
+                x = e[np.arange(len(e)), win]
+                cells.append(f"{x.mean():.1f} / {np.median(x):.1f} / {x.max():.1f}")
+            where = "–" if j is None else f"stage {j}"
+            lines.append(f"| {kk} | {m} | {where} | " + " | ".join(cells) + " |")
+        print(lines[-1], flush=True)
+    oracle = " | ".join(f"{e.min(1).mean():.1f}" for e in errs)
+    lines.append(f"| {k}, best row by ground truth (oracle) | – | – | {oracle} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true",
@@ -151,6 +193,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--ks", default="1,4,8")
     ap.add_argument("--rtols", default="1e-5")
     ap.add_argument("--time-batch", type=int, default=64)
+    ap.add_argument("--rows", type=int, default=0, metavar="K",
+                    help="instead: the row experiment (every one of K hypotheses fitted as a row, "
+                    "collision off, every search evaluated offline)")  # fmt: skip
+    ap.add_argument(
+        "--cap", type=int, default=None, help="--rows: cap per stage (rtol: the first of --rtols)"
+    )
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     d = jsmplx.FitOptions()
@@ -170,6 +218,22 @@ def main(argv: list[str] | None = None) -> None:
         "evaluation set, noisy 2D": (es.targets_noisy, es.image_sizes, es.focal_lengths, gt),
         "hard poses, exact 2D": (hard["targets"], hard["sizes"], hard["focal"], hard["joints"]),
     }
+    if args.rows:
+        kw = {} if args.cap is None else {"max_iters": args.cap}
+        opts = jsmplx.FitOptions(use_collision=False, rtol=rtols[0] if rtols else d.rtol, **kw)
+        exact = {k: v for k, v in sets.items() if "noisy" not in k}
+        table = rows_experiment(model, prior, exact, args.rows, opts)
+        body = (f"Every hypothesis of every frame as a row (`fit_rows`, collision off, rtol "
+                f"{opts.rtol:g} over {opts.window} iterations, cap {opts.max_iters} per stage); "
+                f"evaluation set {n} frames (seed 0), hard poses {len(hard['names'])} frames, "
+                "exact 2D. Each search: prune to the M lowest losses after the given stage, "
+                "the lowest final loss wins; body PA-MPJPE mean / median / max (mm).\n\n"
+                + table)  # fmt: skip
+        print(body)
+        if not args.no_write:
+            append_results("Hypotheses: which search (row experiment)", body,
+                           command_line("hypotheses", argv))  # fmt: skip
+        return
     rest = np.asarray(jsmplx.forward(model, jsmplx.SMPLXParams()).joints)[:22]
     base = {k: evaluate.pa_mpjpe(np.broadcast_to(rest, v[3].shape), v[3]) * 1000
             for k, v in sets.items()}  # fmt: skip
