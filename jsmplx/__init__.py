@@ -29,12 +29,16 @@ from ._evalset import EvalSet as EvalSet
 from ._evalset import NoiseOptions as NoiseOptions
 from ._evalset import corrupt_targets as corrupt_targets
 from ._evalset import make_eval_set as make_eval_set
+from ._fit import HYPOTHESES as HYPOTHESES
 from ._fit import FitOptions as FitOptions
 from ._fit import FitResult as FitResult
+from ._fit import Hypotheses as Hypotheses
 from ._fit import SelfCollision as SelfCollision
 from ._fit import fit as fit
+from ._fit import fit_persons as fit_persons
 from ._fit import fit_rows as fit_rows
 from ._fit import initial_orientations as initial_orientations
+from ._fit import make_hypotheses as make_hypotheses
 from ._fit import prepare_frames as prepare_frames
 from ._fit import self_collision as self_collision
 from ._forward import SMPLXOutput as SMPLXOutput
@@ -126,6 +130,10 @@ __all__ = [
     "NoiseOptions",
     "corrupt_targets",
     "make_eval_set",
+    "HYPOTHESES",
+    "Hypotheses",
+    "fit_persons",
+    "make_hypotheses",
     "FitOptions",
     "FitResult",
     "SelfCollision",

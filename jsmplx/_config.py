@@ -101,10 +101,15 @@ class FitConfig:
     # Solver.
     optim_type: str = "lbfgsls"
     lr: float = 1.0
-    maxiters: int = 150
-    collision_maxiters: int = 30
-    ftol: float = 1e-9
+    # caps per stage (a safety net: stages stop when the loss stops changing, see ftol)
+    maxiters: int = 200
+    collision_maxiters: int = 60
+    # relative loss change over 5 iterations that ends a stage (floored at float resolution)
+    ftol: float = 1e-5
     gtol: float = 1e-9
+    # Multi-hypothesis search (starting points per person, kept after the first stage).
+    hypotheses: int = 8
+    hypotheses_keep: int = 2
     # Batching.
     batch_size: int = 8
     # Video (``jsmplx fit --sequence``, jsmplx.sequence): temporal weights (λ, squared in the
@@ -148,6 +153,10 @@ class FitConfig:
                 f"{source}: sequence_window must be >= 3 and sequence_stride in 1..window, "
                 f"got {self.sequence_window} / {self.sequence_stride}"
             )
+        if not 1 <= self.hypotheses <= 16:
+            raise ConfigError(f"{source}: hypotheses must be in 1..16, got {self.hypotheses}")
+        if self.hypotheses_keep < 1:
+            raise ConfigError(f"{source}: hypotheses_keep must be >= 1, got {self.hypotheses_keep}")
         return self
 
     def to_dict(self) -> dict[str, Any]:
