@@ -29,10 +29,16 @@ import time
 
 HERE = pathlib.Path(__file__).resolve().parent
 #: Not benchmarks: helper modules and one-off scripts.
-SKIP = {"__init__", "__main__", "_common", "train_demo_vposer"}
+SKIP = {
+    "__init__", "__main__", "_common", "train_demo_vposer", "train_demo_gender",
+    "make_gender_fixture",
+}
 #: The accuracy experiments (they also have ``--quick`` sizes): left out of ``--quick``
 #: unless ``--all``, which keeps the quick run to the speed benchmarks of the suite.
-ACCURACY = {"synthetic", "evaluation", "sweep", "budget", "formats", "real_photos"}
+ACCURACY = {
+    "synthetic", "evaluation", "sweep", "budget", "formats", "real_photos", "hypotheses", "gender",
+    "sequence",
+}
 #: End-to-end and accelerator runs (whole `jsmplx fit` commands; a GPU-sized benchmark): left
 #: out of ``--quick`` unless ``--all`` or ``--only``, like the accuracy experiments.
 END_TO_END = {"scale", "gpu"}

@@ -7,10 +7,11 @@ run until its relative loss change is below the tolerance (or a cap is reached).
 
 Every person gets ``K`` starting hypotheses (:data:`HYPOTHESES`: the front/back flip of
 supplementary §3, tilts forward and back, turns about the vertical axis, everyday pose
-archetypes and fixed latent draws) as rows of one ``vmap``; after the first annealing stage
-the ``M`` rows with the lowest loss go on, and the lowest final objective wins. Persons are
-fitted in fixed chunks (``FitOptions.chunk``), so each runs the same compiled program whatever
-the batch size.
+archetypes and fixed latent draws) as rows of one ``vmap``; after ``prune_after`` annealing
+stages the ``M`` rows with the lowest loss go on, and the lowest final objective wins. Persons
+are fitted in fixed chunks (``FitOptions.chunk``, default 1: one person per compiled call), so
+each runs the same compiled program whatever the batch size; with one person per chunk the
+result is bit-for-bit the same alone, padded or in any batch.
 """
 
 from __future__ import annotations
@@ -80,7 +81,9 @@ class FitOptions:
       the ``keep`` lowest-loss ones continue after ``prune_after`` annealing stages (0: after
       the camera stage; the default 3 prunes before the costly collision stages: the loss
       after stage 1 did not predict the final winner, the loss after stage 3 did, see
-      ``benchmarks/RESULTS.md``). ``chunk`` persons form one compiled unit of work.
+      ``benchmarks/RESULTS.md``). ``chunk`` persons form one compiled unit of work; the default 1
+      makes a person's result independent of the other persons (a chunk of several persons
+      batches better on a CPU, but a person's place in it changes the round-off).
     - ``method``: one of :data:`jsmplx._solver.METHODS`; ``history``: the L-BFGS memory.
     - ``flip_threshold``: used by the row-level sweep (:mod:`jsmplx._sweep`) only: 2D
       shoulder distance (px) under which its flipped row is added.
@@ -105,7 +108,7 @@ class FitOptions:
     hypotheses: int = 8
     keep: int = 2
     prune_after: int = 3
-    chunk: int = 4
+    chunk: int = 1
 
     def for_schedule(self, schedule: StageWeights) -> FitOptions:
         """These options with ``collision_start`` set to the first stage of ``schedule`` whose

@@ -40,13 +40,13 @@ from jsmplx import _write
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMALL = ["--maxiters", "3", "--no-collision", "--batch-size", "2", "--no-progress"]
 PERSONS = [("demo_00000", 0), ("demo_00001", 0), ("demo_00001", 1)]  # batches: 2 + 1 (padded)
-HIT = "Persistent compilation cache hit for 'jit_fit_rows'"
-COMPILED = "Finished XLA compilation of jit(fit_rows)"  # logged for a cache hit too
+HIT = "Persistent compilation cache hit for 'jit_fit_persons'"
+COMPILED = "Finished XLA compilation of jit(fit_persons)"  # logged for a cache hit too
 
 
 def _compile_s(log: str) -> float:
     """Seconds JAX spent getting the fit program (an XLA compilation or a cache load)."""
-    (sec,) = re.findall(r"Finished XLA compilation of jit\(fit_rows\) in ([0-9.]+) sec", log)
+    (sec,) = re.findall(r"Finished XLA compilation of jit\(fit_persons\) in ([0-9.]+) sec", log)
     return float(sec)
 
 
@@ -126,9 +126,10 @@ def _interrupt_after_first_batch(
 ) -> dict[str, Any]:
     """Start a run, send SIGINT once the first batch's two persons have new markers and the
     second batch is being fitted, wait for the exit. The marker is written a few milliseconds
-    before the person's bookkeeping ends; the second batch's fit takes seconds (about 3 s at
-    load average 12: the run's fit_s less tracing and cache loading), so the signal goes 0.3 s
-    after the markers."""
+    before the person's bookkeeping ends (milliseconds); the second batch's fit takes about
+    0.5 s on a quiet machine (about 3 s at load average 12: the run's fit_s less tracing and
+    cache loading; at 0.3 s the fit had sometimes ended on a quiet machine), so the signal
+    goes 0.1 s after the markers."""
     log = out.parent / "interrupted.log"
     proc = _jsmplx(args, env, log)
     first = PERSONS[:2]
@@ -136,7 +137,7 @@ def _interrupt_after_first_batch(
     while time.monotonic() < deadline and proc.poll() is None:
         markers = [_write.read_done_marker(out, *p) for p in first]
         if all(m is not None and m != old[p] for m, p in zip(markers, first, strict=True)):
-            time.sleep(0.3)
+            time.sleep(0.1)
             proc.send_signal(signal.SIGINT)
             break
         time.sleep(0.02)
@@ -241,15 +242,16 @@ def test_editing_one_keypoint_file_refits_exactly_that_frame(runs: dict[str, Any
 def test_second_run_reuses_the_persistent_compile_cache(runs: dict[str, Any]) -> None:
     first, edited, resumed = runs["first"], runs["edited"], runs["resumed"]
     assert HIT not in first["log"]  # fresh cache: compiled, and the program kept
-    assert any(n.startswith("jit_fit_rows-") for n in runs["entries_first"])
+    assert any(n.startswith("jit_fit_persons-") for n in runs["entries_first"])
     assert HIT in edited["log"]  # the next process loads it
     assert runs["entries_edited"] == runs["entries_first"]  # nothing new was written
     # measured on 2 shared cores: compilation 48.6 s, cache loads 0.75-1.7 s (load average 7);
-    # 163 s and 2.8-7.9 s (load average 20)
-    assert _compile_s(edited["log"]) < _compile_s(first["log"]) / 5
+    # 163 s and 2.8-7.9 s (load average 20); with the multi-hypothesis program, beside one other
+    # test process: compilation 39.4 s, cache loads 3.4-8.7 s
+    assert _compile_s(edited["log"]) < _compile_s(first["log"]) / 3
     # a new focal length is traced data, not a new program
     assert HIT in resumed["log"] and runs["entries_resumed"] == runs["entries_first"]
-    assert _compile_s(resumed["log"]) < _compile_s(first["log"]) / 5
+    assert _compile_s(resumed["log"]) < _compile_s(first["log"]) / 3
 
 
 def test_ctrl_c_during_a_compiled_call_keeps_completed_persons(runs: dict[str, Any]) -> None:

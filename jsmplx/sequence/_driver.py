@@ -133,8 +133,11 @@ def fit_tracks(
     # 1. per-frame warm start of all detected frames
     rows = [(k, i) for k, s in enumerate(seen) for i in np.flatnonzero(s)]
     init_iters = options.init_iters
+    # one starting point per frame (the temporal solve corrects the rest), in chunks of 32
+    # frames: the warm start as measured in benchmarks/RESULTS.md ("Video")
     fopts = FitOptions(max_iters=init_iters, camera_iters=min(30, init_iters),
-                       use_collision=False, history=options.history)  # fmt: skip
+                       use_collision=False, history=options.history, hypotheses=1, keep=1,
+                       chunk=32)  # fmt: skip
     per: dict[str, Any] = {}
     if rows:
         per = fit(model, np.stack([targets[k][i] for k, i in rows]),
