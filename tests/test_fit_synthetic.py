@@ -8,7 +8,7 @@ collision-off programs):
 
 - accuracy against the ground truth and the mean-pose baseline;
 - batch invariance: the persons fitted 8 at a time, 3 at a time (padded) and alone (padded)
-  agree within 2 mm body PA-MPJPE (the issue's bound);
+  give bit-for-bit equal results;
 - sharded against unsharded: ``fit()`` over two devices against :func:`fit_persons` on one;
 - the collision term: active in its stages; pairs with and without it recorded.
 
@@ -120,28 +120,24 @@ def test_accuracy_against_ground_truth_and_mean_pose(run):
     np.testing.assert_array_equal(run["loss"], np.min(run["hyp_losses"], axis=1))
 
 
-def test_batch_size_padding_and_cobatched_persons_change_a_result_by_under_2_mm(run):
-    """Batches of 8, 3 (padded) and 1 (padded) run the same compiled chunk program, but a
-    person's place in the chunk still changes the round-off. Measured: per-person body
-    PA-MPJPE within 1.3 mm of the batch of 8 (the issue's bound is 2 mm), joints within 6 cm,
-    and the same winning hypothesis for 5 of the 7 persons fitted again (the others won with a
-    near-equal loss)."""
-    gt = run["gt"]
-    e8 = _body_error_mm(run["full_joints"], gt)
-    e3 = _body_error_mm(run["b3_joints"], gt[: len(run["b3_joints"])])
-    e1 = _body_error_mm(run["b1_joints"], gt[-1:])
-    diffs = np.concatenate([np.abs(e3 - e8[: len(e3)]), np.abs(e1 - e8[-1:])])
-    assert diffs.max() <= 2.0, diffs
-    same = np.concatenate([run["b3_hyp"] == run["full_hyp"][: len(run["b3_hyp"])],
-                           run["b1_hyp"] == run["full_hyp"][-1:]])  # fmt: skip
-    assert same.sum() >= 5, (run["b3_hyp"], run["b1_hyp"], run["full_hyp"])
+def test_batch_size_padding_and_cobatched_persons_do_not_change_a_result(run):
+    """Batches of 8, 3 (padded) and 1 (padded): every person is one call of the same compiled
+    one-person program (``FitOptions.chunk = 1``), so the results are bit-for-bit equal,
+    winners included. Measured 2026-12-16: joints and winners identical (0.0 m); with chunks
+    of 4 persons the same comparison had differed by up to 3.7 mm body PA-MPJPE."""
+    n3 = len(run["b3_joints"])
+    np.testing.assert_array_equal(run["b3_joints"], run["full_joints"][:n3])
+    np.testing.assert_array_equal(run["b1_joints"], run["full_joints"][-1:])
+    np.testing.assert_array_equal(run["b3_hyp"], run["full_hyp"][:n3])
+    np.testing.assert_array_equal(run["b1_hyp"], run["full_hyp"][-1:])
 
 
 def test_sharded_fit_is_close_to_one_device_fit(run):
     """``fit()`` over two host devices (shard_map, one chunk per device) against
     :func:`fit_persons` on one device: a different compiled program, so different round-off
     and, with near-equal losses, other winners. Measured: body PA-MPJPE differences 0.6–4.8
-    mm over the 4 persons (asserted: under 1.5 × 4.8 mm)."""
+    mm over the 4 persons with chunks of 4, 0.1–3.9 mm with one-person chunks (asserted: under
+    1.5 × 4.8 mm)."""
     e_sh = _body_error_mm(run["full_joints"][:4], run["gt"][:4])
     e_one = _body_error_mm(run["one_joints"], run["gt"][:4])
     assert np.abs(e_sh - e_one).max() < 1.5 * 4.8, (e_sh, e_one)
