@@ -119,13 +119,16 @@ def test_sphere_centre_projects_to_mask_centroid() -> None:
 def test_large_mesh_speed() -> None:
     s = trimesh.creation.icosphere(subdivisions=5)  # 10,242 vertices, 20,480 faces
     v = s.vertices * [0.3, 0.9, 0.2] + [0.0, 0.0, 3.0]  # a body-sized blob, ~200 x 600 px
-    R.rasterize(v, s.faces, 1000.0, (500, 500), (1000, 1000))
-    t0 = time.process_time()  # CPU time: the test machine's cores are shared
-    img = R.render_overlay(None, v, s.faces, 1000.0, (500, 500), (1000, 1000))
-    cpu = time.process_time() - t0
+    R.render_overlay(None, v, s.faces, 1000.0, (500, 500), (1000, 1000))  # first-call costs
+    cpu = []
+    for _ in range(3):  # the fastest of 3: the test machine's cores are shared
+        t0 = time.process_time()
+        img = R.render_overlay(None, v, s.faces, 1000.0, (500, 500), (1000, 1000))
+        cpu.append(time.process_time() - t0)
     assert img.shape == (1000, 1000, 3)
-    # measured 0.40-0.45 s CPU (three runs, load average 12 on 2 cores)
-    assert cpu < 0.7, f"overlay of a 20k-face mesh at 1000x1000 took {cpu:.2f} s CPU"
+    # measured after the first call: 0.15-0.18 s CPU per overlay (quiet 2-core machine); the
+    # first call took 1.07 s, which is why it is left out
+    assert min(cpu) < 1.5 * 0.18, f"overlay of a 20k-face mesh at 1000x1000 took {cpu} s CPU"
 
 
 def test_overlay_blend_keypoints_and_side_view() -> None:
