@@ -9,6 +9,7 @@ leading batch shape and is safe to differentiate at its singular points.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 __all__ = [
@@ -129,3 +130,13 @@ def quaternion_to_axis_angle(q: Float[Array, "... 4"]) -> Float[Array, "... 3"]:
 def matrix_to_axis_angle(rotation: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
     """Rotation matrix -> axis-angle through :func:`matrix_to_quaternion` (robust near π)."""
     return quaternion_to_axis_angle(matrix_to_quaternion(rotation))
+
+
+def axis_rotation(axis: int, angle: float) -> np.ndarray:
+    """Host-side (numpy) 3×3 rotation by ``angle`` (rad) about coordinate axis ``axis``
+    (0: x, 1: y, 2: z), right-handed; used to pose synthetic bodies and motions."""
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    r = np.eye(3)
+    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+    return r

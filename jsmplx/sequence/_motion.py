@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from .._posegen import JOINT_NAMES, clip_to_limits, euler_to_axis_angle
+from .._rotations import axis_rotation as _rot
 
 __all__ = ["SyntheticSequence", "motion_angles", "make_sequence", "write_sequence"]
 
@@ -87,14 +88,6 @@ class SyntheticSequence:
     focal_length: float
     fps: float
     names: list[str] = field(default_factory=list)
-
-
-def _rot(axis: int, a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    r = np.eye(3)
-    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
-    return r
 
 
 def make_sequence(

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._rotations import axis_rotation as _rot
+
 __all__ = ["Frame", "make_frames", "write_frames", "project", "keypoint_json"]
 
 
@@ -36,14 +38,6 @@ class Frame:
 def project(points: np.ndarray, focal: float, center: np.ndarray) -> np.ndarray:
     """Pinhole projection (…, 3) → (…, 2): ``u = f X/Z + cx``, ``v = f Y/Z + cy``."""
     return focal * points[..., :2] / points[..., 2:3] + center
-
-
-def _rot(axis: int, a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    r = np.eye(3)
-    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
-    return r
 
 
 def _axis_angle(r: np.ndarray) -> np.ndarray:
