@@ -115,11 +115,13 @@ def main(argv: list[str] | None = None) -> None:
         f"One person, {n} frames (640×480, f = {cfg.focal_length:g}), "
         f"{int((~seen).sum())} frames occluded (no detection). Sequence options: window "
         f"{cfg.sequence_window}, stride {cfg.sequence_stride}, {cfg.sequence_init_iters} "
-        f"L-BFGS iterations per stage in the per-frame warm start and {cfg.sequence_iters} in "
+        f"L-BFGS iterations per stage and {cfg.sequence_init_hypotheses} hypotheses per frame "
+        f"in the per-frame warm start and {cfg.sequence_iters} iterations in "
         f"the window solve; temporal λ: joint acceleration {cfg.temporal_joint_acceleration:g}, "
         f"pose velocity {cfg.temporal_pose_velocity:g}, translation acceleration "
         f"{cfg.temporal_transl_acceleration:g}, joint velocity {cfg.temporal_joint_velocity:g}. "
-        "Per-frame: `jsmplx.fit`, default budget (150 per stage), no collision.",
+        "Per-frame: `jsmplx.fit` with the default `FitOptions` "
+        f"({jsmplx.FitOptions().hypotheses} hypotheses, stages to convergence) but no collision.",
         "",
         "| method | PA-MPJPE (mm) | accel error (mm/frame²) | betas std | frames/s (end to end, "
         "compile incl.) | notes |",
@@ -134,8 +136,9 @@ def main(argv: list[str] | None = None) -> None:
         f"Acceleration error ratio per-frame / sequence: "
         f"{m_pf['accel_error_mm'] / m_seq_seen['accel_error_mm']:.1f}×; PA-MPJPE "
         f"{m_pf['pa_mpjpe_mm']:.1f} → {m_seq_seen['pa_mpjpe_mm']:.1f} mm. Load average "
-        f"(1/5/15 min) before / after the sequence run: {load0} → {load1} (the 2 cores are "
-        "shared with other jobs: the times are upper bounds).",
+        f"(1/5/15 min) before / after the sequence run: {load0} → {load1} ("
+        + ("a quiet machine)." if max(float(load0.split()[0]), float(load1.split()[0])) < 2.5
+           else "the 2 cores were shared with other jobs: the times are upper bounds)."),
         "",
     ]  # fmt: skip
     print("\n".join(lines), flush=True)
@@ -181,7 +184,8 @@ def main(argv: list[str] | None = None) -> None:
         pf3, _ = _per_frame(model, prior, tg3, s3.image_size)
         base = _metrics_seen(pf3["joints"][:, :22], gt3, pf3["seen"], pf3["var_betas"])
         opts = sq.SequenceOptions(window=cfg.sequence_window, stride=cfg.sequence_stride,
-                                  init_iters=cfg.sequence_init_iters, iters=cfg.sequence_iters)
+                                  init_iters=cfg.sequence_init_iters, iters=cfg.sequence_iters,
+                                  init_hypotheses=cfg.sequence_init_hypotheses)
         rows3 = [_row("per-frame", base, None, "")]
         grid = [(0, 300, 10, 300), (0, 1000, 10, 1000), (0, 1000, 30, 3000),
                 (30, 1000, 30, 3000), (0, 3000, 30, 3000)]  # fmt: skip

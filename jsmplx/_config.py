@@ -121,7 +121,8 @@ class FitConfig:
     sequence_window: int = 16
     sequence_stride: int = 12
     sequence_init_iters: int = 30
-    sequence_iters: int = 30
+    sequence_init_hypotheses: int = 4
+    sequence_iters: int = 60
     sequence_max_gap: int = 15
     sequence_frame_rate: float = 30.0
 
@@ -157,6 +158,9 @@ class FitConfig:
             raise ConfigError(f"{source}: hypotheses must be in 1..16, got {self.hypotheses}")
         if self.hypotheses_keep < 1:
             raise ConfigError(f"{source}: hypotheses_keep must be >= 1, got {self.hypotheses_keep}")
+        if not 1 <= self.sequence_init_hypotheses <= 16:
+            raise ConfigError(f"{source}: sequence_init_hypotheses must be in 1..16, got "
+                              f"{self.sequence_init_hypotheses}")  # fmt: skip
         return self
 
     def to_dict(self) -> dict[str, Any]:

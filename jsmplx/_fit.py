@@ -769,7 +769,13 @@ def fit(
     data, valid = prepare_frames(targets, sizes, focal, dtype)
     devices = jax.local_devices()
     unit = max(1, options.chunk) * len(devices)
-    chunks = []
+    chunks: list[Any] = []
+    in_flight: list[tuple[Any, int]] = []  # dispatched calls not yet read back (at most 2)
+
+    def read_back() -> None:
+        res, k = in_flight.pop(0)
+        chunks.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:k], res))
+
     for s in range(0, p, unit):
         idx = np.arange(s, min(s + unit, p))
         pad = np.concatenate([idx, np.full(unit - idx.size, idx[0])])
@@ -778,7 +784,13 @@ def fit(
             res = _sharded_call(problem, schedule, d, hyp, options, devices)
         else:
             res = fit_persons(problem, schedule, d, hyp, options)
-        chunks.append(jax.tree_util.tree_map(lambda x, k=idx.size: np.asarray(x)[:k], res))
+        # the next chunk is dispatched before this one is read back (JAX's asynchronous
+        # dispatch), so the device does not wait while the host copies results out
+        in_flight.append((res, idx.size))
+        if len(in_flight) > 1:
+            read_back()
+    while in_flight:
+        read_back()
     if not chunks:
         raise ValueError("fit() needs at least one person")
     res = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *chunks)

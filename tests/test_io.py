@@ -526,3 +526,22 @@ def test_config_file_errors(tmp_path: pathlib.Path) -> None:
     (tmp_path / "bad.yaml").write_text("a: [1, 2\n")
     with pytest.raises(ConfigError, match="invalid YAML"):
         load_config(tmp_path / "bad.yaml")
+
+
+def test_obj_writer_matches_trimesh_export(tmp_path: pathlib.Path) -> None:
+    """The fast OBJ text equals trimesh's OBJ export line for line (comment lines aside) and
+    reads back to the same vertices (8 decimals) and faces."""
+    import trimesh
+
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(57, 3)).astype(np.float32) * [1.0, 1e-3, 100.0]
+    v[0] = [-0.0, 0.0, 1e-9]
+    f = np.concatenate([rng.permutation(57), rng.integers(0, 57, size=63)]).reshape(40, 3)
+    ours = [ln for ln in _write.obj_bytes(v, f).decode().splitlines() if not ln.startswith("#")]
+    ref = trimesh.Trimesh(v.astype(np.float64), f, process=False).export(file_type="obj")
+    theirs = [ln for ln in ref.splitlines() if ln and not ln.startswith("#")]
+    assert ours == theirs
+    _write.write_mesh(tmp_path / "m.obj", v, f)
+    back = trimesh.load(tmp_path / "m.obj", process=False, force="mesh")
+    np.testing.assert_allclose(back.vertices, v, atol=5e-9)
+    np.testing.assert_array_equal(back.faces, f)

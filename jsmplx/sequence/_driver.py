@@ -133,11 +133,12 @@ def fit_tracks(
     # 1. per-frame warm start of all detected frames
     rows = [(k, i) for k, s in enumerate(seen) for i in np.flatnonzero(s)]
     init_iters = options.init_iters
-    # one starting point per frame (the temporal solve corrects the rest), in chunks of 32
-    # frames: the warm start as measured in benchmarks/RESULTS.md ("Video")
+    # options.init_hypotheses starting points per frame, in chunks of 32 rows (frames ×
+    # hypotheses): the warm start as measured in benchmarks/RESULTS.md ("Video")
+    k = max(1, options.init_hypotheses)
     fopts = FitOptions(max_iters=init_iters, camera_iters=min(30, init_iters),
-                       use_collision=False, history=options.history, hypotheses=1, keep=1,
-                       chunk=32)  # fmt: skip
+                       use_collision=False, history=options.history, hypotheses=k,
+                       keep=min(2, k), chunk=max(1, 32 // k))  # fmt: skip
     per: dict[str, Any] = {}
     if rows:
         per = fit(model, np.stack([targets[k][i] for k, i in rows]),

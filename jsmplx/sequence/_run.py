@@ -184,6 +184,7 @@ def run_sequence(
         spans.append((f0, f1))
     opts = SequenceOptions(window=cfg.sequence_window, stride=cfg.sequence_stride,
                            init_iters=cfg.sequence_init_iters, iters=cfg.sequence_iters,
+                           init_hypotheses=cfg.sequence_init_hypotheses,
                            max_gap=cfg.sequence_max_gap,
                            frame_rate=cfg.sequence_frame_rate)  # fmt: skip
     temporal = default_temporal_weights(

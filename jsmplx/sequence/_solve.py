@@ -80,7 +80,9 @@ class SequenceOptions:
     """Static settings of a sequence fit (a change recompiles).
 
     ``window`` frames per window, consecutive windows ``stride`` frames apart; ``init_iters``
-    L-BFGS iterations per stage of the per-frame warm start (camera stage: ``min(30, ·)``);
+    L-BFGS iterations per stage of the per-frame warm start (camera stage: ``min(30, ·)``) and
+    ``init_hypotheses`` its starting points per frame (:func:`jsmplx.fit`'s search, the best 2
+    kept after stage 3);
     ``iters`` per stage of the window solve; ``history`` the L-BFGS memory; ``max_gap`` the
     frames a track may go unseen before it ends; ``frame_rate`` written to the animation
     files.
@@ -89,7 +91,8 @@ class SequenceOptions:
     window: int = 16
     stride: int = 12
     init_iters: int = 30
-    iters: int = 30
+    init_hypotheses: int = 4
+    iters: int = 60
     history: int = 10
     method: str = DEFAULT_METHOD
     rtol: float = 1e-9
