@@ -24,8 +24,10 @@ identity switches, frames/s.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import pathlib
+import sys
 import tempfile
 import time
 
@@ -78,6 +80,75 @@ def _load_avg() -> str:
     return f"{a[0]:.1f} / {a[1]:.1f} / {a[2]:.1f}"
 
 
+def _warm_start_sweep(args: argparse.Namespace) -> None:
+    """PA-MPJPE and acceleration error of the two crossing persons against
+    ``sequence_init_hypotheses`` and ``sequence_iters`` (the other settings: defaults)."""
+    base = jsmplx.FitConfig()
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="jsmplx_seq_"))
+    seq2 = sq.make_sequence(args.frames2, persons=2, seed=args.seed + 1,
+                            focal_length=base.focal_length)  # fmt: skip
+    sq.write_sequence(seq2, tmp / "two")
+    rows = ["| warm-start hypotheses | window iterations | person 0 PA-MPJPE / accel | person 1 "
+            "PA-MPJPE / accel | wall (s) |", "|---:|---:|---|---|---:|"]  # fmt: skip
+    for k, it in ((1, 30), (1, 60), (1, 100), (2, 60), (4, 30), (4, 60)):
+        cfg = dataclasses.replace(base, sequence_init_hypotheses=k, sequence_iters=it)
+        t0 = time.perf_counter()
+        run = sq.run_sequence(tmp / "two", tmp / f"out_{k}_{it}", cfg, quiet=True)
+        t = time.perf_counter() - t0
+        ev = sq.evaluate_run(run, seq2.truth, [g["joints"] for g in seq2.ground_truth])
+        acc = {m["person"]: m for m in ev["track_accuracy"]}
+        cells = [f"{acc[p]['pa_mpjpe_mm']:.1f} / {acc[p]['accel_error_mm']:.1f}" if p in acc
+                 else "–" for p in (0, 1)]  # fmt: skip
+        rows.append(f"| {k} | {it} | {cells[0]} | {cells[1]} | {t:.0f} |")
+        print(rows[-1], flush=True)
+    text = "\n".join([
+        f"Two persons whose paths cross, {args.frames2} frames (seed {args.seed + 1}), "
+        "`run_sequence` with the default config except the two settings of each row; "
+        f"PA-MPJPE (mm) / acceleration error (mm/frame²) per person. Load average at the end: "
+        f"{_load_avg()} (wall times are upper bounds when loaded).", "", *rows])  # fmt: skip
+    print(text)
+    if not args.no_record:
+        append_results("Video: warm-start hypotheses and window iterations", text,
+                       command_line("sequence", sys.argv[1:]))  # fmt: skip
+
+
+def _time_only(args: argparse.Namespace) -> None:
+    """Frames/s of the one-person sequence, end to end (compilation included, fresh process),
+    with the defaults and with the earlier defaults in the same run."""
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="jsmplx_seq_"))
+    seq = sq.make_sequence(args.frames, persons=1, seed=args.seed,
+                           focal_length=jsmplx.FitConfig().focal_length)
+    sq.write_sequence(seq, tmp / "one")
+    gt = seq.ground_truth[0]["joints"][:, :22]
+    new = jsmplx.FitConfig()
+    old = dataclasses.replace(new, sequence_init_hypotheses=1, sequence_iters=30)
+    rows = ["| settings | frames/s (end to end) | wall (s) | read+track / fit / write (s) | "
+            "PA-MPJPE (mm) | accel error (mm/frame²) | load average before → after |",
+            "|---|---:|---:|---|---:|---:|---|"]  # fmt: skip
+    for name, cfg in (("defaults", new), ("earlier defaults (baseline)", old)):
+        load0 = _load_avg()
+        t0 = time.perf_counter()
+        run = sq.run_sequence(tmp / "one", tmp / f"out_{len(rows)}", cfg, quiet=True)
+        t = time.perf_counter() - t0
+        res = run.results[0]
+        m = sq.sequence_metrics(res["joints"], gt, res["var_betas"])
+        tm = run.timing
+        rows.append(f"| {name}: {cfg.sequence_init_hypotheses} hypotheses, "
+                    f"{cfg.sequence_iters} iterations | {args.frames / t:.2f} | {t:.0f} | "
+                    f"{tm['read_track_s']:.1f} / {tm['fit_s']:.0f} / {tm['write_s']:.0f} | "
+                    f"{m['pa_mpjpe_mm']:.1f} | {m['accel_error_mm']:.2f} | {load0} → "
+                    f"{_load_avg()} |")  # fmt: skip
+        print(rows[-1], flush=True)
+    text = "\n".join([
+        f"One person, {args.frames} frames (seed {args.seed}), `run_sequence` (what `jsmplx fit "
+        "--sequence` runs) in this process, compilation included; the earlier defaults run "
+        "second and reuse the programs whose shapes agree.", "", *rows])  # fmt: skip
+    print(text)
+    if not args.no_record:
+        append_results("Video: 300-frame sequence end to end (time only)", text,
+                       command_line("sequence", sys.argv[1:]))  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--frames", type=int, default=300)
@@ -86,7 +157,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--sweep", action="store_true")
     ap.add_argument("--sweep-frames", type=int, default=48)
     ap.add_argument("--no-record", action="store_true")
+    ap.add_argument("--time-only", action="store_true",
+                    help="only the one-person sequence end to end, with the defaults and, as "
+                         "the baseline, the earlier defaults (1 hypothesis, 30 iterations)")
+    ap.add_argument("--warm-start-sweep", action="store_true",
+                    help="only the two crossing persons, against the warm-start hypotheses "
+                         "and the window iterations")
     args = ap.parse_args(argv)
+    if args.warm_start_sweep:
+        _warm_start_sweep(args)
+        return
+    if args.time_only:
+        _time_only(args)
+        return
     t_all = time.perf_counter()
     cfg = jsmplx.FitConfig()
     lines = []
