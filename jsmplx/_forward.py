@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
@@ -115,17 +116,55 @@ def full_pose(model: SMPLXModel, params: SMPLXParams) -> Float[Array, " P3"]:
     return jnp.concatenate(parts) + model.pose_mean
 
 
-def shaped_rest(
-    model: SMPLXModel, params: SMPLXParams
-) -> tuple[Float[Array, "V 3"], Float[Array, "J 3"]]:
-    """Steps 2–3: shaped rest vertices ``T + S·[β, ψ]`` and regressed rest joints."""
+def _blend_coeffs(model: SMPLXModel, params: SMPLXParams) -> Float[Array, " S"]:
     dt = model.v_template.dtype
     coeffs = [_field(params.betas, model.num_betas, dt, "betas")]
     if model.num_expression_coeffs:
         coeffs.append(_field(params.expression, model.num_expression_coeffs, dt, "expression"))
-    c = jnp.concatenate(coeffs)
-    v_shaped = model.v_template + jnp.einsum("vks,s->vk", model.shapedirs, c)
-    return v_shaped, model.j_regressor @ v_shaped
+    return jnp.concatenate(coeffs)
+
+
+def _rest_joints(model: SMPLXModel, c: Float[Array, " S"]) -> Float[Array, "J 3"]:
+    """Step 3 without the mesh: ``J_reg·(T + S·c) = J_reg·T + (J_reg·S)·c`` (both precomputed)."""
+    return model.j_template + jnp.einsum("jks,s->jk", model.j_shapedirs, c)
+
+
+def shaped_rest(
+    model: SMPLXModel, params: SMPLXParams
+) -> tuple[Float[Array, "V 3"], Float[Array, "J 3"]]:
+    """Steps 2–3: shaped rest vertices ``T + S·[β, ψ]`` and regressed rest joints."""
+    c = _blend_coeffs(model, params)
+    v_shaped = model.v_template_cm + (c @ model.shapedirs_cm).reshape(3, -1)
+    return v_shaped.T, _rest_joints(model, c)
+
+
+@jax.custom_vjp
+def _blend(x: Float[Array, " K"], dirs: Float[Array, "K N"]) -> Float[Array, " N"]:
+    """``x @ dirs``, the blend-shape product (steps 2 and 4), with a reverse rule whose product
+    keeps ``dirs`` in front: ``x̄ = dirs · ȳ``.
+
+    Under ``vmap`` the plain rule becomes a ``(B, N) × (N, K)`` product; XLA:CPU runs the same
+    numbers as ``(K, N) × (N, B)`` about twice as fast for the 486 × 31,425 pose directions
+    (measured in benchmarks/forward.py's profile, see RESULTS.md), and the optimisation barrier
+    stops it from folding the trailing transpose back into the slow form.
+    """
+    # the barrier keeps one product: XLA would split a product of a concatenation into one
+    # product per part (three for betas, expression and pose feature), each writing V·3 values
+    return jax.lax.optimization_barrier(x) @ dirs
+
+
+def _blend_fwd(x, dirs):  # noqa: ANN001, ANN202 - custom_vjp plumbing
+    y = _blend.fun(x.value, dirs.value)
+    return y, (x.value if dirs.perturbed else None, dirs.value)
+
+
+def _blend_bwd(res, g):  # noqa: ANN001, ANN202 - custom_vjp plumbing
+    x, dirs = res
+    dx = jax.lax.optimization_barrier(dirs @ g)
+    return dx, (None if x is None else jnp.outer(x, g))
+
+
+_blend.defvjp(_blend_fwd, _blend_bwd, symbolic_zeros=True)
 
 
 @functools.lru_cache(maxsize=64)
@@ -162,15 +201,27 @@ def rigid_transforms(
     return trans, jnp.concatenate([rot, skin_t[:, :, None]], axis=-1)
 
 
+def _skin_rows(
+    weights: Float[Array, "V J"], transforms: Float[Array, "J 3 4"], rows: Float[Array, "3 V"]
+) -> Float[Array, "3 V"]:
+    """Step 5 on coordinate-major points ``rows = [x; y; z]``.
+
+    The blended transforms are 12 rows over the vertices, ``(12, J) · (J, V)``: under ``vmap``
+    one ``(B·12, J) × (J, V)`` product with contiguous rows. The 3×4 products are then one
+    elementwise loop over whole rows (no per-vertex 3×4 matmuls, no strided access), and so are
+    their reverse-mode products.
+    """
+    t = transforms.reshape(transforms.shape[0], 12).T @ weights.T
+    x, y, z = rows[0], rows[1], rows[2]
+    return jnp.stack([t[4 * a] * x + t[4 * a + 1] * y + t[4 * a + 2] * z + t[4 * a + 3]
+                      for a in range(3)])  # fmt: skip
+
+
 def skin(
     weights: Float[Array, "V J"], transforms: Float[Array, "J 3 4"], points: Float[Array, "V 3"]
 ) -> Float[Array, "V 3"]:
     """Step 5: linear blend skinning ``v' = Σ_j w_vj (R_j v + t_j)``."""
-    t = (weights @ transforms.reshape(transforms.shape[0], 12)).reshape(-1, 3, 4)
-    # one (3×4)·(4) product on homogeneous points: measured fastest on XLA:CPU for forward and
-    # forward+grad at B = 1 and 64 (the 3×3 product plus a separate translation is ~1.6× slower)
-    homogeneous = jnp.concatenate([points, jnp.ones_like(points[:, :1])], axis=-1)
-    return jnp.einsum("vab,vb->va", t, homogeneous)
+    return _skin_rows(weights, transforms, points.T).T
 
 
 def landmarks(
@@ -212,27 +263,44 @@ def forward(model: SMPLXModel, params: SMPLXParams) -> SMPLXOutput:
     at zero rotation.
     """
     pose = full_pose(model, params)
-    v_shaped, rest_joints = shaped_rest(model, params)
+    c = _blend_coeffs(model, params)
     rots = rodrigues(pose.reshape(-1, 3))
     eye = jnp.eye(3, dtype=rots.dtype)
     pose_feature = (rots[1:] - eye).reshape(-1)
-    v_posed = v_shaped + (pose_feature @ model.posedirs).reshape(-1, 3)
-    joints, transforms = rigid_transforms(rots, rest_joints, model.parents)
-    vertices = skin(model.lbs_weights, transforms, v_posed)
+    # steps 2 and 4 on coordinate-major rows [x; y; z] of the vertices (see _skin_rows)
+    offsets = _blend(jnp.concatenate([c, pose_feature]), model.blend_cm)
+    v_posed = model.v_template_cm + offsets.reshape(3, -1)
+    joints, transforms = rigid_transforms(rots, _rest_joints(model, c), model.parents)
+    t = _field(params.transl, 3, v_posed.dtype, "transl")
+    # the translation is added in the skinning loop; landmarks are then taken from the
+    # translated vertices and corrected by t·(1 − Σ bary), equal to adding t afterwards
+    vertices = (_skin_rows(model.lbs_weights, transforms, v_posed) + t[:, None]).T
 
-    out = [joints, vertices[model.vertex_joint_ids]]
+    out = [joints + t, vertices[model.vertex_joint_ids]]
     if model.kind == "smplx":
-        out.append(landmarks(vertices, model.faces, model.lmk_faces_idx, model.lmk_bary_coords))
+        out.append(
+            _landmarks_t(vertices, model.faces, model.lmk_faces_idx, model.lmk_bary_coords, t)
+        )
         if model.use_face_contour:
             row = dynamic_contour_rows(pose)
             out.append(
-                landmarks(
+                _landmarks_t(
                     vertices,
                     model.faces,
                     model.dynamic_lmk_faces_idx[row],
                     model.dynamic_lmk_bary_coords[row],
+                    t,
                 )
             )
-    all_joints = jnp.concatenate(out, axis=0)
-    t = _field(params.transl, 3, vertices.dtype, "transl")
-    return SMPLXOutput(vertices=vertices + t, joints=all_joints + t, full_pose=pose)
+    return SMPLXOutput(vertices=vertices, joints=jnp.concatenate(out, axis=0), full_pose=pose)
+
+
+def _landmarks_t(
+    vertices: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    face_idx: Int[Array, " L"],
+    bary: Float[Array, "L 3"],
+    t: Float[Array, " 3"],
+) -> Float[Array, "L 3"]:
+    """Translated landmarks from translated vertices: ``Σ b (v + t) + t (1 − Σ b)``."""
+    return landmarks(vertices, faces, face_idx, bary) + (1 - jnp.sum(bary, -1))[:, None] * t

@@ -91,11 +91,19 @@ class SMPLXModel(eqx.Module):
     counts share a compiled program. ``V`` vertices, ``F`` faces, ``J`` joints, ``S`` =
     ``num_betas + num_expression_coeffs`` blend shapes, ``K`` hand PCA components, ``L`` static
     landmarks.
+
+    The blend directions are stored once, coordinate-major (the forward pass keeps its vertices
+    as three rows of ``V``): ``blend_cm`` stacks the ``S`` shape directions on the ``P = 9(J−1)``
+    pose-corrective directions, ``blend_cm[k, c·V + v]``, so that steps 2 and 4 are one matrix
+    product. :attr:`shapedirs_cm`, :attr:`posedirs_cm` and :attr:`posedirs` (the file's
+    vertex-major ``(P, V·3)`` order) are views of it. ``shapedirs`` (the file's layout),
+    ``v_template_cm``, ``j_template`` and ``j_shapedirs`` are derived by :func:`load_model` (in
+    float64, rounded once); the rest joints need no product over the vertices.
     """
 
     v_template: Float[Array, "V 3"]
     shapedirs: Float[Array, "V 3 S"]
-    posedirs: Float[Array, "P V3"]
+    blend_cm: Float[Array, "SP 3V"]
     j_regressor: Float[Array, "J V"]
     lbs_weights: Float[Array, "V J"]
     faces: Int[Array, "F 3"]
@@ -107,6 +115,10 @@ class SMPLXModel(eqx.Module):
     dynamic_lmk_faces_idx: Int[Array, "79 17"]
     dynamic_lmk_bary_coords: Float[Array, "79 17 3"]
     vertex_joint_ids: Int[Array, " 21"]
+    # derived at load time for the forward pass (same numbers, other layouts):
+    v_template_cm: Float[Array, "3 V"]  # v_template.T
+    j_template: Float[Array, "J 3"]  # J_regressor · v_template
+    j_shapedirs: Float[Array, "J 3 S"]  # J_regressor · shapedirs: rest joints are linear in c
     parents: tuple[int, ...] = eqx.field(static=True)
     kind: str = eqx.field(static=True)
     num_betas: int = eqx.field(static=True)
@@ -121,6 +133,22 @@ class SMPLXModel(eqx.Module):
     def num_joints(self) -> int:
         """Number of skeleton joints (55, 52 or 24)."""
         return len(self.parents)
+
+    @property
+    def shapedirs_cm(self) -> Float[Array, "S 3V"]:
+        """Shape and expression directions, ``shapedirs_cm[s, c·V + v] = shapedirs[v, c, s]``."""
+        return self.blend_cm[: self.num_betas + self.num_expression_coeffs]
+
+    @property
+    def posedirs_cm(self) -> Float[Array, "P 3V"]:
+        """Pose-corrective directions, coordinate-major: ``posedirs_cm[p, c·V + v]``."""
+        return self.blend_cm[self.num_betas + self.num_expression_coeffs :]
+
+    @property
+    def posedirs(self) -> Float[Array, "P V3"]:
+        """Pose-corrective directions in the file's order, ``posedirs[p, 3·v + c]``."""
+        pd = self.posedirs_cm
+        return pd.reshape(pd.shape[0], 3, -1).transpose(0, 2, 1).reshape(pd.shape[0], -1)
 
     @property
     def num_vertices(self) -> int:
@@ -321,7 +349,7 @@ def load_model(
     posedirs = _get(raw, "posedirs", p)
     npose = 9 * (nj - 1)
     _check_shape(posedirs, (nv, 3, npose), "posedirs", p)
-    posedirs = posedirs.reshape(nv * 3, npose).T
+    posedirs_cm = posedirs.transpose(2, 1, 0).reshape(npose, 3 * nv)
 
     j_regressor = _get(raw, "J_regressor", p)
     _check_shape(j_regressor, (nj, nv), "J_regressor", p)
@@ -380,10 +408,12 @@ def load_model(
     def i(a: np.ndarray) -> Array:
         return jax.device_put(np.asarray(a, dtype=np.int32))
 
+    sd64 = shapedirs.astype(np.float64)
+    jr64 = j_regressor.astype(np.float64)
     return SMPLXModel(
         v_template=f(v_template),
         shapedirs=f(shapedirs),
-        posedirs=f(posedirs),
+        blend_cm=f(np.concatenate([sd64.transpose(2, 1, 0).reshape(-1, 3 * nv), posedirs_cm])),
         j_regressor=f(j_regressor),
         lbs_weights=f(weights),
         faces=i(faces),
@@ -395,6 +425,9 @@ def load_model(
         dynamic_lmk_faces_idx=i(dyn_idx),
         dynamic_lmk_bary_coords=f(dyn_bary),
         vertex_joint_ids=i(vids),
+        v_template_cm=f(v_template.T),
+        j_template=f(jr64 @ v_template),
+        j_shapedirs=f(np.einsum("jv,vks->jks", jr64, sd64)),
         parents=parents,
         kind=kind,
         num_betas=nb,

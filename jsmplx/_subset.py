@@ -51,11 +51,11 @@ class VertexSubset(eqx.Module):
 
 def gather_vertices(model: SMPLXModel, ids: Int[Array, " M"]) -> VertexSubset:
     """The per-vertex arrays of ``model`` at vertex ``ids`` (traceable: ids may be traced)."""
-    cols = (3 * ids[:, None] + jnp.arange(3)).reshape(-1)
+    cols = (ids[:, None] + model.num_vertices * jnp.arange(3)).reshape(-1)  # coordinate-major
     return VertexSubset(
         v_template=model.v_template[ids],
         shapedirs=model.shapedirs[ids],
-        posedirs=jnp.take(model.posedirs, cols, axis=1),
+        posedirs=jnp.take(model.posedirs_cm, cols, axis=1),
         lbs_weights=model.lbs_weights[ids],
     )
 
@@ -86,8 +86,8 @@ def joints_model(model: SMPLXModel) -> JointsModel:
     lookup[subset] = np.arange(subset.size, dtype=np.int32)
     # numpy, then one device_put per array: eager JAX ops and jnp.asarray compile a program each
     jr, vt, sd = (np.asarray(a) for a in (model.j_regressor, model.v_template, model.shapedirs))
-    pd = np.asarray(model.posedirs)
-    cols = (3 * subset[:, None] + np.arange(3)).reshape(-1)
+    pd = np.asarray(model.posedirs_cm)
+    cols = (subset[:, None] + model.num_vertices * np.arange(3)).reshape(-1)  # coordinate-major
     return JointsModel(
         model=model,
         j_template=jax.device_put(jr @ vt),
