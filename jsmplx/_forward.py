@@ -4,6 +4,15 @@
 and expression blend shapes, joint regression, Rodrigues rotations and pose correctives, the
 rigid kinematic chain, skinning, vertex joints, static and dynamic face landmarks, and the
 translation. It is unbatched; batch with ``jax.vmap(forward, in_axes=(None, 0))``.
+
+Layout (chosen for XLA:CPU by profiling forward + gradient at B = 64 on an official-size
+model; benchmarks/forward.py times it): vertices are kept coordinate-major, three rows of
+``V``, so that the shape and pose blend is one ``(S + P) × 3V`` product, the skinning is one
+``(12, J) × (J, V)`` product per body followed by an elementwise loop over whole rows, and the
+rest joints come from the precomputed ``J_reg·T`` and ``J_reg·S`` (no product over the
+vertices). The blend product has a custom reverse rule (``_blend``), so ``forward`` supports
+reverse-mode differentiation (``grad``, ``vjp``, ``value_and_grad``) and not forward mode
+(``jvp``, ``jacfwd``).
 """
 
 from __future__ import annotations
@@ -14,6 +23,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import CustomVJPPrimal
 from jaxtyping import Array, Float, Int
 
 from ._model import SMPLXModel
@@ -140,25 +150,27 @@ def shaped_rest(
 
 @jax.custom_vjp
 def _blend(x: Float[Array, " K"], dirs: Float[Array, "K N"]) -> Float[Array, " N"]:
-    """``x @ dirs``, the blend-shape product (steps 2 and 4), with a reverse rule whose product
-    keeps ``dirs`` in front: ``x̄ = dirs · ȳ``.
+    """``x @ dirs``, the blend-shape product of steps 2 and 4, with its own reverse rule.
 
-    Under ``vmap`` the plain rule becomes a ``(B, N) × (N, K)`` product; XLA:CPU runs the same
-    numbers as ``(K, N) × (N, B)`` about twice as fast for the 486 × 31,425 pose directions
-    (measured in benchmarks/forward.py's profile, see RESULTS.md), and the optimisation barrier
-    stops it from folding the trailing transpose back into the slow form.
+    The rule computes ``x̄ = dirs · ȳ`` with ``dirs`` in front. Under ``vmap`` XLA:CPU would
+    otherwise run it as ``(B, N) × (N, K)``, and for the 506 × 31,425 blend directions that is
+    about half as fast as ``(K, N) × (N, B)`` (28 ms against 55 ms at B = 64, measured on the
+    shared 2-core CPU; forward + gradient of the whole forward pass 261 against 208 bodies/s in
+    the same run). The optimisation barriers keep XLA from folding the transpose back into the
+    slow form, and from splitting the product of the concatenated coefficients into one product
+    per part (betas, expression, pose feature), each writing all ``N`` values.
     """
-    # the barrier keeps one product: XLA would split a product of a concatenation into one
-    # product per part (three for betas, expression and pose feature), each writing V·3 values
     return jax.lax.optimization_barrier(x) @ dirs
 
 
-def _blend_fwd(x, dirs):  # noqa: ANN001, ANN202 - custom_vjp plumbing
-    y = _blend.fun(x.value, dirs.value)
-    return y, (x.value if dirs.perturbed else None, dirs.value)
+def _blend_fwd(
+    x: CustomVJPPrimal, dirs: CustomVJPPrimal
+) -> tuple[Array, tuple[Array | None, Array]]:
+    # x is kept only when the directions themselves are differentiated (rare: a model fit)
+    return _blend.fun(x.value, dirs.value), (x.value if dirs.perturbed else None, dirs.value)
 
 
-def _blend_bwd(res, g):  # noqa: ANN001, ANN202 - custom_vjp plumbing
+def _blend_bwd(res: tuple[Array | None, Array], g: Array) -> tuple[Array, Array | None]:
     x, dirs = res
     dx = jax.lax.optimization_barrier(dirs @ g)
     return dx, (None if x is None else jnp.outer(x, g))
@@ -259,8 +271,8 @@ def forward(model: SMPLXModel, params: SMPLXParams) -> SMPLXOutput:
 
     Traced: every array of ``params`` and ``model``. Static: the counts and flags of ``model``
     (betas, PCA components, contour, tree), so one compiled program serves all bodies of a
-    model. Pure: returns new arrays. Differentiable in every parameter; Rodrigues is exact
-    at zero rotation.
+    model. Pure: returns new arrays. Differentiable in reverse mode in every parameter (and
+    in the model's arrays); Rodrigues is exact at zero rotation.
     """
     pose = full_pose(model, params)
     c = _blend_coeffs(model, params)

@@ -7,6 +7,7 @@ import json
 import pickle
 import zipfile
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -114,9 +115,78 @@ def test_grad_matches_finite_differences(model64, cases, group):
 
 
 def eqx_replace(p, name, value):
-    import equinox as eqx
-
     return eqx.tree_at(lambda t: getattr(t, name), p, value)
+
+
+def test_model_array_gradients_match_finite_differences(model64, cases):
+    """The blend product's own reverse rule (``_blend``) also gives the cotangents of the model's
+    arrays: blend directions, template, skinning weights, against central differences."""
+    p = _params(cases, "pca6_contour", rows=0, dtype=jnp.float64)
+    rng = np.random.default_rng(1)
+    w_v = jnp.asarray(rng.normal(size=model64.v_template.shape))
+    w_j = jnp.asarray(rng.normal(size=(144, 3)))
+
+    names = ("blend_cm", "v_template_cm", "lbs_weights")
+
+    def loss(arrays):
+        m = eqx.tree_at(lambda t: tuple(getattr(t, n) for n in names), model64, arrays)
+        out = jsmplx.forward(m, p)
+        return jnp.sum(out.vertices * w_v) + jnp.sum(out.joints * w_j)
+
+    x0 = tuple(getattr(model64, n) for n in names)
+    g = jax.jit(jax.grad(loss))(x0)
+    loss = jax.jit(loss)
+    eps = 1e-6
+    for k, index in ((0, (3, 5)), (0, (40, 200)), (1, (1, 7)), (2, (9, 2))):
+        e = [jnp.zeros_like(x) for x in x0]
+        e[k] = e[k].at[index].set(eps)
+        hi = tuple(x + d for x, d in zip(x0, e, strict=True))
+        lo = tuple(x - d for x, d in zip(x0, e, strict=True))
+        fd = float((loss(hi) - loss(lo)) / (2 * eps))
+        got = float(g[k][index])
+        assert abs(got - fd) <= 1e-6 * max(1.0, abs(fd)), (names[k], index, got, fd)
+
+
+def test_batched_gradient_equals_per_body_gradient(model64, cases):
+    """vmap of the reverse rule: the gradient of a sum over 8 bodies equals each body's own."""
+    p = _params(cases, "pca6_contour", dtype=jnp.float64)
+
+    def loss(q):
+        out = jsmplx.forward(model64, q)
+        return jnp.sum(out.vertices**2) + jnp.sum(jnp.sin(out.joints))
+
+    batched = jax.jit(jax.grad(lambda q: jnp.sum(jax.vmap(loss)(q))))(p)
+    grad_one = jax.jit(jax.grad(loss))
+    for i in (0, 5):
+        one = grad_one(jax.tree_util.tree_map(lambda x, i=i: x[i], p))
+        leaves = zip(
+            jax.tree_util.tree_leaves(batched), jax.tree_util.tree_leaves(one), strict=True
+        )
+        for a, b in leaves:
+            np.testing.assert_allclose(a[i], b, rtol=1e-12, atol=1e-12)
+
+
+def test_stored_layouts_are_the_file_arrays(golden, meta):
+    """``posedirs`` (a view of the coordinate-major ``blend_cm``), ``shapedirs_cm`` and the
+    precomputed rest-joint regression equal the file's arrays in the file's order."""
+    raw = {k: np.asarray(v, np.float64) for k, v in np.load(golden / "model.npz").items()}
+    m = jsmplx.load_model(golden / "model.npz", vertex_ids=meta["vertex_ids"], dtype=jnp.float64)
+    nv = raw["v_template"].shape[0]
+    np.testing.assert_array_equal(m.posedirs, raw["posedirs"].reshape(nv * 3, -1).T)
+    sd = np.asarray(m.shapedirs_cm).reshape(-1, 3, nv).transpose(2, 1, 0)
+    np.testing.assert_array_equal(sd, np.asarray(m.shapedirs))
+    np.testing.assert_array_equal(m.v_template_cm, raw["v_template"].T)
+    np.testing.assert_allclose(m.j_template, raw["J_regressor"] @ raw["v_template"], atol=1e-12)
+    np.testing.assert_allclose(
+        m.j_shapedirs, np.einsum("jv,vks->jks", raw["J_regressor"], m.shapedirs), atol=1e-12
+    )
+
+
+def test_forward_mode_is_refused_with_a_clear_error(model64):
+    """The documented limit of the custom reverse rule: jvp raises rather than returning junk."""
+    with pytest.raises(TypeError, match="forward-mode"):
+        jax.jvp(lambda q: jsmplx.forward(model64, jsmplx.SMPLXParams(body_pose=q)).joints,
+                (jnp.zeros(63),), (jnp.ones(63),))  # fmt: skip
 
 
 def test_rodrigues_gradient_finite_at_zero():
