@@ -10,20 +10,23 @@ model; benchmarks/forward.py times it): vertices are kept coordinate-major, thre
 ``V``, so that the shape and pose blend is one ``(S + P) × 3V`` product, the skinning is one
 ``(12, J) × (J, V)`` product per body followed by an elementwise loop over whole rows, and the
 rest joints come from the precomputed ``J_reg·T`` and ``J_reg·S`` (no product over the
-vertices). The blend product has a custom reverse rule (``_blend``), so ``forward`` supports
-reverse-mode differentiation (``grad``, ``vjp``, ``value_and_grad``) and not forward mode
-(``jvp``, ``jacfwd``).
+vertices). The blend product is a small primitive (``_blend_p``) whose transpose rule keeps
+the large operand in front; it has jvp, transpose and batching rules, so ``forward`` works
+under ``jit``, ``vmap``, ``grad``, ``jvp`` / ``jacfwd`` and their compositions.
 """
 
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.custom_derivatives import CustomVJPPrimal
+from jax.core import ShapedArray
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
 from jaxtyping import Array, Float, Int
 
 from ._model import SMPLXModel
@@ -148,35 +151,65 @@ def shaped_rest(
     return v_shaped.T, _rest_joints(model, c)
 
 
-@jax.custom_vjp
-def _blend(x: Float[Array, " K"], dirs: Float[Array, "K N"]) -> Float[Array, " N"]:
-    """``x @ dirs``, the blend-shape product of steps 2 and 4, with its own reverse rule.
-
-    The rule computes ``x̄ = dirs · ȳ`` with ``dirs`` in front. Under ``vmap`` XLA:CPU would
-    otherwise run it as ``(B, N) × (N, K)``, and for the 506 × 31,425 blend directions that is
-    about half as fast as ``(K, N) × (N, B)`` (28 ms against 55 ms at B = 64, measured on the
-    shared 2-core CPU; forward + gradient of the whole forward pass 261 against 208 bodies/s in
-    the same run). The optimisation barriers keep XLA from folding the transpose back into the
-    slow form, and from splitting the product of the concatenated coefficients into one product
-    per part (betas, expression, pose feature), each writing all ``N`` values.
-    """
+def _blend_impl(x: Array, dirs: Array) -> Array:
+    # the barrier keeps one product: XLA would split a product of a concatenation into one
+    # product per part (betas, expression, pose feature), each writing all N values
     return jax.lax.optimization_barrier(x) @ dirs
 
 
-def _blend_fwd(
-    x: CustomVJPPrimal, dirs: CustomVJPPrimal
-) -> tuple[Array, tuple[Array | None, Array]]:
-    # x is kept only when the directions themselves are differentiated (rare: a model fit)
-    return _blend.fun(x.value, dirs.value), (x.value if dirs.perturbed else None, dirs.value)
+#: ``x @ dirs`` (``x`` of shape ``(..., K)``, ``dirs`` ``(K, N)``), the blend-shape product of
+#: steps 2 and 4, as a primitive with its own rules. The transpose rule computes
+#: ``x̄ = (dirs · ȳᵀ)ᵀ`` with ``dirs`` in front. Under ``vmap`` JAX's rule for a matrix product
+#: becomes a ``(B, N) × (N, K)`` product, and for the 506 × 31,425 blend directions XLA:CPU runs
+#: that about half as fast as ``(K, N) × (N, B)`` (28 ms against 55 ms at B = 64 on the shared
+#: 2-core CPU; forward + gradient of the whole forward pass 261 against 208 bodies/s in the
+#: same run); the barrier keeps XLA from folding the transpose back into the slow form. The
+#: tangent rule is the product itself, so forward mode (``jvp``, ``jacfwd``) works as before.
+_blend_p = Primitive("jsmplx_blend")
+_blend_p.def_impl(_blend_impl)
+_blend_p.def_abstract_eval(
+    lambda x, dirs: ShapedArray(x.shape[:-1] + dirs.shape[-1:], jnp.result_type(x, dirs))
+)
+mlir.register_lowering(_blend_p, mlir.lower_fun(_blend_impl, multiple_results=False))
 
 
-def _blend_bwd(res: tuple[Array | None, Array], g: Array) -> tuple[Array, Array | None]:
-    x, dirs = res
-    dx = jax.lax.optimization_barrier(dirs @ g)
-    return dx, (None if x is None else jnp.outer(x, g))
+def _blend_jvp(primals: tuple[Array, Array], tangents: tuple[Any, Any]) -> tuple[Array, Any]:
+    x, dirs = primals
+    dx, ddirs = tangents
+    terms = [_blend_p.bind(dx, dirs)] if type(dx) is not ad.Zero else []
+    if type(ddirs) is not ad.Zero:
+        terms.append(_blend_p.bind(x, ddirs))
+    return _blend_p.bind(x, dirs), terms[0] if len(terms) == 1 else terms[0] + terms[1]
 
 
-_blend.defvjp(_blend_fwd, _blend_bwd, symbolic_zeros=True)
+def _blend_transpose(ct: Any, x: Any, dirs: Any) -> tuple[Array | None, Array | None]:
+    if type(ct) is ad.Zero:
+        return None, None
+    ct2 = ct.reshape(-1, ct.shape[-1])
+    if ad.is_undefined_primal(x):  # linear in x
+        return jax.lax.optimization_barrier(dirs @ ct2.T).T.reshape(x.aval.shape), None
+    return None, x.reshape(-1, x.shape[-1]).T @ ct2  # linear in dirs: Σ over leading dims
+
+
+def _blend_batch(args: tuple[Array, Array], dims: tuple[Any, Any]) -> tuple[Array, int]:
+    x, dirs = args
+    bx, bd = dims
+    if bd is None:  # shared directions (the usual case): the batch is one more leading dim
+        return _blend_p.bind(jnp.moveaxis(x, bx, 0), dirs), 0
+    dirs = jnp.moveaxis(dirs, bd, 0)
+    if bx is None:
+        return jnp.einsum("...k,bkn->b...n", x, dirs), 0
+    return jnp.einsum("b...k,bkn->b...n", jnp.moveaxis(x, bx, 0), dirs), 0
+
+
+ad.primitive_jvps[_blend_p] = _blend_jvp
+ad.primitive_transposes[_blend_p] = _blend_transpose
+batching.primitive_batchers[_blend_p] = _blend_batch
+
+
+def _blend(x: Float[Array, " K"], dirs: Float[Array, "K N"]) -> Float[Array, " N"]:
+    """``x @ dirs`` through :data:`_blend_p` (steps 2 and 4)."""
+    return _blend_p.bind(x, dirs)
 
 
 @functools.lru_cache(maxsize=64)
@@ -271,8 +304,8 @@ def forward(model: SMPLXModel, params: SMPLXParams) -> SMPLXOutput:
 
     Traced: every array of ``params`` and ``model``. Static: the counts and flags of ``model``
     (betas, PCA components, contour, tree), so one compiled program serves all bodies of a
-    model. Pure: returns new arrays. Differentiable in reverse mode in every parameter (and
-    in the model's arrays); Rodrigues is exact at zero rotation.
+    model. Pure: returns new arrays. Differentiable (forward and reverse mode) in every
+    parameter and in the model's arrays; Rodrigues is exact at zero rotation.
     """
     pose = full_pose(model, params)
     c = _blend_coeffs(model, params)

@@ -182,11 +182,28 @@ def test_stored_layouts_are_the_file_arrays(golden, meta):
     )
 
 
-def test_forward_mode_is_refused_with_a_clear_error(model64):
-    """The documented limit of the custom reverse rule: jvp raises rather than returning junk."""
-    with pytest.raises(TypeError, match="forward-mode"):
-        jax.jvp(lambda q: jsmplx.forward(model64, jsmplx.SMPLXParams(body_pose=q)).joints,
-                (jnp.zeros(63),), (jnp.ones(63),))  # fmt: skip
+def test_forward_mode_equals_reverse_mode(model64, cases):
+    """The blend primitive's jvp and transpose rules agree: jacfwd = jacrev (joints w.r.t. body
+    pose and betas), and a jvp w.r.t. the blend directions equals a central difference."""
+    p = _params(cases, "pca6_contour", rows=4, dtype=jnp.float64)
+
+    def joints(pose, betas):
+        q = eqx.tree_at(lambda t: (t.body_pose, t.betas), p, (pose, betas))
+        return jsmplx.forward(model64, q).joints
+
+    fwd = jax.jit(jax.jacfwd(joints, argnums=(0, 1)))(p.body_pose, p.betas)
+    rev = jax.jit(jax.jacrev(joints, argnums=(0, 1)))(p.body_pose, p.betas)
+    for a, b in zip(fwd, rev, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+
+    def verts(dirs):
+        return jsmplx.forward(eqx.tree_at(lambda m: m.blend_cm, model64, dirs), p).vertices
+
+    d0 = model64.blend_cm
+    e = jnp.asarray(np.random.default_rng(2).normal(size=d0.shape))
+    _, tangent = jax.jvp(verts, (d0,), (e,))
+    fd = (verts(d0 + 1e-6 * e) - verts(d0 - 1e-6 * e)) / 2e-6
+    np.testing.assert_allclose(tangent, fd, atol=1e-8)
 
 
 def test_rodrigues_gradient_finite_at_zero():
