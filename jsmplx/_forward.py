@@ -4,15 +4,29 @@
 and expression blend shapes, joint regression, Rodrigues rotations and pose correctives, the
 rigid kinematic chain, skinning, vertex joints, static and dynamic face landmarks, and the
 translation. It is unbatched; batch with ``jax.vmap(forward, in_axes=(None, 0))``.
+
+Layout (chosen for XLA:CPU by profiling forward + gradient at B = 64 on an official-size
+model; benchmarks/forward.py times it): vertices are kept coordinate-major, three rows of
+``V``, so that the shape and pose blend is one ``(S + P) × 3V`` product, the skinning is one
+``(12, J) × (J, V)`` product per body followed by an elementwise loop over whole rows, and the
+rest joints come from the precomputed ``J_reg·T`` and ``J_reg·S`` (no product over the
+vertices). The blend product is a small primitive (``_blend_p``) whose transpose rule keeps
+the large operand in front; it has jvp, transpose and batching rules, so ``forward`` works
+under ``jit``, ``vmap``, ``grad``, ``jvp`` / ``jacfwd`` and their compositions.
 """
 
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import ShapedArray
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
 from jaxtyping import Array, Float, Int
 
 from ._model import SMPLXModel
@@ -115,17 +129,87 @@ def full_pose(model: SMPLXModel, params: SMPLXParams) -> Float[Array, " P3"]:
     return jnp.concatenate(parts) + model.pose_mean
 
 
-def shaped_rest(
-    model: SMPLXModel, params: SMPLXParams
-) -> tuple[Float[Array, "V 3"], Float[Array, "J 3"]]:
-    """Steps 2–3: shaped rest vertices ``T + S·[β, ψ]`` and regressed rest joints."""
+def _blend_coeffs(model: SMPLXModel, params: SMPLXParams) -> Float[Array, " S"]:
     dt = model.v_template.dtype
     coeffs = [_field(params.betas, model.num_betas, dt, "betas")]
     if model.num_expression_coeffs:
         coeffs.append(_field(params.expression, model.num_expression_coeffs, dt, "expression"))
-    c = jnp.concatenate(coeffs)
-    v_shaped = model.v_template + jnp.einsum("vks,s->vk", model.shapedirs, c)
-    return v_shaped, model.j_regressor @ v_shaped
+    return jnp.concatenate(coeffs)
+
+
+def _rest_joints(model: SMPLXModel, c: Float[Array, " S"]) -> Float[Array, "J 3"]:
+    """Step 3 without the mesh: ``J_reg·(T + S·c) = J_reg·T + (J_reg·S)·c`` (both precomputed)."""
+    return model.j_template + jnp.einsum("jks,s->jk", model.j_shapedirs, c)
+
+
+def shaped_rest(
+    model: SMPLXModel, params: SMPLXParams
+) -> tuple[Float[Array, "V 3"], Float[Array, "J 3"]]:
+    """Steps 2–3: shaped rest vertices ``T + S·[β, ψ]`` and regressed rest joints."""
+    c = _blend_coeffs(model, params)
+    v_shaped = model.v_template_cm + (c @ model.shapedirs_cm).reshape(3, -1)
+    return v_shaped.T, _rest_joints(model, c)
+
+
+def _blend_impl(x: Array, dirs: Array) -> Array:
+    # the barrier keeps one product: XLA would split a product of a concatenation into one
+    # product per part (betas, expression, pose feature), each writing all N values
+    return jax.lax.optimization_barrier(x) @ dirs
+
+
+#: ``x @ dirs`` (``x`` of shape ``(..., K)``, ``dirs`` ``(K, N)``), the blend-shape product of
+#: steps 2 and 4, as a primitive with its own rules. The transpose rule computes
+#: ``x̄ = (dirs · ȳᵀ)ᵀ`` with ``dirs`` in front. Under ``vmap`` JAX's rule for a matrix product
+#: becomes a ``(B, N) × (N, K)`` product, and for the 506 × 31,425 blend directions XLA:CPU runs
+#: that about half as fast as ``(K, N) × (N, B)`` (28 ms against 55 ms at B = 64 on the shared
+#: 2-core CPU; forward + gradient of the whole forward pass 261 against 208 bodies/s in the
+#: same run); the barrier keeps XLA from folding the transpose back into the slow form. The
+#: tangent rule is the product itself, so forward mode (``jvp``, ``jacfwd``) works as before.
+_blend_p = Primitive("jsmplx_blend")
+_blend_p.def_impl(_blend_impl)
+_blend_p.def_abstract_eval(
+    lambda x, dirs: ShapedArray(x.shape[:-1] + dirs.shape[-1:], jnp.result_type(x, dirs))
+)
+mlir.register_lowering(_blend_p, mlir.lower_fun(_blend_impl, multiple_results=False))
+
+
+def _blend_jvp(primals: tuple[Array, Array], tangents: tuple[Any, Any]) -> tuple[Array, Any]:
+    x, dirs = primals
+    dx, ddirs = tangents
+    terms = [_blend_p.bind(dx, dirs)] if type(dx) is not ad.Zero else []
+    if type(ddirs) is not ad.Zero:
+        terms.append(_blend_p.bind(x, ddirs))
+    return _blend_p.bind(x, dirs), terms[0] if len(terms) == 1 else terms[0] + terms[1]
+
+
+def _blend_transpose(ct: Any, x: Any, dirs: Any) -> tuple[Array | None, Array | None]:
+    if type(ct) is ad.Zero:
+        return None, None
+    ct2 = ct.reshape(-1, ct.shape[-1])
+    if ad.is_undefined_primal(x):  # linear in x
+        return jax.lax.optimization_barrier(dirs @ ct2.T).T.reshape(x.aval.shape), None
+    return None, x.reshape(-1, x.shape[-1]).T @ ct2  # linear in dirs: Σ over leading dims
+
+
+def _blend_batch(args: tuple[Array, Array], dims: tuple[Any, Any]) -> tuple[Array, int]:
+    x, dirs = args
+    bx, bd = dims
+    if bd is None:  # shared directions (the usual case): the batch is one more leading dim
+        return _blend_p.bind(jnp.moveaxis(x, bx, 0), dirs), 0
+    dirs = jnp.moveaxis(dirs, bd, 0)
+    if bx is None:
+        return jnp.einsum("...k,bkn->b...n", x, dirs), 0
+    return jnp.einsum("b...k,bkn->b...n", jnp.moveaxis(x, bx, 0), dirs), 0
+
+
+ad.primitive_jvps[_blend_p] = _blend_jvp
+ad.primitive_transposes[_blend_p] = _blend_transpose
+batching.primitive_batchers[_blend_p] = _blend_batch
+
+
+def _blend(x: Float[Array, " K"], dirs: Float[Array, "K N"]) -> Float[Array, " N"]:
+    """``x @ dirs`` through :data:`_blend_p` (steps 2 and 4)."""
+    return _blend_p.bind(x, dirs)
 
 
 @functools.lru_cache(maxsize=64)
@@ -162,15 +246,27 @@ def rigid_transforms(
     return trans, jnp.concatenate([rot, skin_t[:, :, None]], axis=-1)
 
 
+def _skin_rows(
+    weights: Float[Array, "V J"], transforms: Float[Array, "J 3 4"], rows: Float[Array, "3 V"]
+) -> Float[Array, "3 V"]:
+    """Step 5 on coordinate-major points ``rows = [x; y; z]``.
+
+    The blended transforms are 12 rows over the vertices, ``(12, J) · (J, V)``: under ``vmap``
+    one ``(B·12, J) × (J, V)`` product with contiguous rows. The 3×4 products are then one
+    elementwise loop over whole rows (no per-vertex 3×4 matmuls, no strided access), and so are
+    their reverse-mode products.
+    """
+    t = transforms.reshape(transforms.shape[0], 12).T @ weights.T
+    x, y, z = rows[0], rows[1], rows[2]
+    return jnp.stack([t[4 * a] * x + t[4 * a + 1] * y + t[4 * a + 2] * z + t[4 * a + 3]
+                      for a in range(3)])  # fmt: skip
+
+
 def skin(
     weights: Float[Array, "V J"], transforms: Float[Array, "J 3 4"], points: Float[Array, "V 3"]
 ) -> Float[Array, "V 3"]:
     """Step 5: linear blend skinning ``v' = Σ_j w_vj (R_j v + t_j)``."""
-    t = (weights @ transforms.reshape(transforms.shape[0], 12)).reshape(-1, 3, 4)
-    # one (3×4)·(4) product on homogeneous points: measured fastest on XLA:CPU for forward and
-    # forward+grad at B = 1 and 64 (the 3×3 product plus a separate translation is ~1.6× slower)
-    homogeneous = jnp.concatenate([points, jnp.ones_like(points[:, :1])], axis=-1)
-    return jnp.einsum("vab,vb->va", t, homogeneous)
+    return _skin_rows(weights, transforms, points.T).T
 
 
 def landmarks(
@@ -208,31 +304,48 @@ def forward(model: SMPLXModel, params: SMPLXParams) -> SMPLXOutput:
 
     Traced: every array of ``params`` and ``model``. Static: the counts and flags of ``model``
     (betas, PCA components, contour, tree), so one compiled program serves all bodies of a
-    model. Pure: returns new arrays. Differentiable in every parameter; Rodrigues is exact
-    at zero rotation.
+    model. Pure: returns new arrays. Differentiable (forward and reverse mode) in every
+    parameter and in the model's arrays; Rodrigues is exact at zero rotation.
     """
     pose = full_pose(model, params)
-    v_shaped, rest_joints = shaped_rest(model, params)
+    c = _blend_coeffs(model, params)
     rots = rodrigues(pose.reshape(-1, 3))
     eye = jnp.eye(3, dtype=rots.dtype)
     pose_feature = (rots[1:] - eye).reshape(-1)
-    v_posed = v_shaped + (pose_feature @ model.posedirs).reshape(-1, 3)
-    joints, transforms = rigid_transforms(rots, rest_joints, model.parents)
-    vertices = skin(model.lbs_weights, transforms, v_posed)
+    # steps 2 and 4 on coordinate-major rows [x; y; z] of the vertices (see _skin_rows)
+    offsets = _blend(jnp.concatenate([c, pose_feature]), model.blend_cm)
+    v_posed = model.v_template_cm + offsets.reshape(3, -1)
+    joints, transforms = rigid_transforms(rots, _rest_joints(model, c), model.parents)
+    t = _field(params.transl, 3, v_posed.dtype, "transl")
+    # the translation is added in the skinning loop; landmarks are then taken from the
+    # translated vertices and corrected by t·(1 − Σ bary), equal to adding t afterwards
+    vertices = (_skin_rows(model.lbs_weights, transforms, v_posed) + t[:, None]).T
 
-    out = [joints, vertices[model.vertex_joint_ids]]
+    out = [joints + t, vertices[model.vertex_joint_ids]]
     if model.kind == "smplx":
-        out.append(landmarks(vertices, model.faces, model.lmk_faces_idx, model.lmk_bary_coords))
+        out.append(
+            _landmarks_t(vertices, model.faces, model.lmk_faces_idx, model.lmk_bary_coords, t)
+        )
         if model.use_face_contour:
             row = dynamic_contour_rows(pose)
             out.append(
-                landmarks(
+                _landmarks_t(
                     vertices,
                     model.faces,
                     model.dynamic_lmk_faces_idx[row],
                     model.dynamic_lmk_bary_coords[row],
+                    t,
                 )
             )
-    all_joints = jnp.concatenate(out, axis=0)
-    t = _field(params.transl, 3, vertices.dtype, "transl")
-    return SMPLXOutput(vertices=vertices + t, joints=all_joints + t, full_pose=pose)
+    return SMPLXOutput(vertices=vertices, joints=jnp.concatenate(out, axis=0), full_pose=pose)
+
+
+def _landmarks_t(
+    vertices: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    face_idx: Int[Array, " L"],
+    bary: Float[Array, "L 3"],
+    t: Float[Array, " 3"],
+) -> Float[Array, "L 3"]:
+    """Translated landmarks from translated vertices: ``Σ b (v + t) + t (1 − Σ b)``."""
+    return landmarks(vertices, faces, face_idx, bary) + (1 - jnp.sum(bary, -1))[:, None] * t
