@@ -89,11 +89,17 @@ def _plain_rodrigues(aa: jax.Array) -> jax.Array:
     return jnp.eye(3, dtype=aa.dtype) + s * kx + (1 - c) * kx @ kx
 
 
-def plain_lbs(model: jsmplx.SMPLXModel, params: jsmplx.SMPLXParams) -> tuple[jax.Array, ...]:
+def plain_lbs(
+    model: jsmplx.SMPLXModel, params: jsmplx.SMPLXParams, posedirs: jax.Array | None = None
+) -> tuple[jax.Array, ...]:
     """Baseline: linear blend skinning written plainly in JAX, batched by hand (no vmap), the
     way the PyTorch layer does it: dense (B, V, J) × (B, J, 16) skinning matrices, 4 × 4
     homogeneous transforms, a joint-by-joint kinematic chain. Same outputs as
-    ``jsmplx.forward`` (vertices; joints, vertex joints, landmarks)."""
+    ``jsmplx.forward`` (vertices; joints, vertex joints, landmarks). ``posedirs`` ``(P, V·3)``
+    in the file's order (default ``model.posedirs``, a view computed from jsmplx's own layout:
+    pass it precomputed so the baseline does not pay for that transpose)."""
+    if posedirs is None:
+        posedirs = model.posedirs
     pose = jax.vmap(jsmplx.full_pose, in_axes=(None, 0))(model, params)
     b = pose.shape[0]
     coeffs = jnp.concatenate([params.betas, params.expression], axis=1)
@@ -101,7 +107,7 @@ def plain_lbs(model: jsmplx.SMPLXModel, params: jsmplx.SMPLXParams) -> tuple[jax
     joints = jnp.einsum("bik,ji->bjk", v_shaped, model.j_regressor)
     rot = _plain_rodrigues(pose.reshape(-1, 3)).reshape(b, -1, 3, 3)
     feature = (rot[:, 1:] - jnp.eye(3, dtype=rot.dtype)).reshape(b, -1)
-    v_posed = v_shaped + (feature @ model.posedirs).reshape(b, -1, 3)
+    v_posed = v_shaped + (feature @ posedirs).reshape(b, -1, 3)
     parents = np.array(model.parents)
     rel = joints.at[:, 1:].add(-joints[:, parents[1:]])
     bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], rot.dtype), (*rel.shape[:2], 1, 4))
@@ -130,8 +136,10 @@ def _jax_programs(model: jsmplx.SMPLXModel) -> dict[str, tuple]:
         out = jax.vmap(jsmplx.forward, in_axes=(None, 0))(model, params)
         return out.vertices, out.joints
 
+    posedirs = jnp.asarray(np.asarray(model.posedirs))  # the file's layout, made once
+
     def fwd_p(params):
-        return plain_lbs(model, params)
+        return plain_lbs(model, params, posedirs)
 
     progs = {}
     for name, fwd in (("jsmplx", fwd_j), ("plain", fwd_p)):
