@@ -106,14 +106,17 @@ def render_crops(
     *,
     image_size: tuple[int, int] = (256, 256),
     size: int = INPUT_SIZE,
-) -> tuple[np.ndarray, int]:
+    with_keypoints: bool = False,
+) -> tuple[np.ndarray, int] | tuple[np.ndarray, int, np.ndarray]:
     """``n`` frames of the ``gender`` ("male"/"female") procedural body rendered
     (:func:`render_frames`) and cropped by the §9.1 criteria.
 
     Returns the accepted crops ``(m, size, size, 3)`` uint8 and the number of frames whose
-    person failed the criteria (``m + rejected = n``).
+    person failed the criteria (``m + rejected = n``). With ``with_keypoints`` also the exact
+    (noise-free) BODY_25 projections in crop pixels ``(m, 25, 3)``, rows ``(x, y, visible)``:
+    the ground truth the demo's scratch stage regresses as an auxiliary target.
     """
-    crops, rejected = [], 0
+    crops, kps, rejected = [], [], 0
     for fr in render_frames(n, gender, seed, image_size=image_size):
         body = np.asarray(fr.keypoints["people"][0]["pose_keypoints_2d"]).reshape(-1, 3)
         box = crop_box(body)
@@ -121,5 +124,10 @@ def render_crops(
             rejected += 1
             continue
         crops.append(extract_crop(fr.image, box, size))
+        gt = np.asarray(fr.ground_truth["keypoints"][0][:25], np.float64)
+        xy = (gt[:, :2] - np.array([box.x0, box.y0])) * (size / box.side)
+        kps.append(np.concatenate([xy, gt[:, 2:3]], axis=1))
     out = np.stack(crops) if crops else np.zeros((0, size, size, 3), np.uint8)
-    return out, rejected
+    if not with_keypoints:
+        return out, rejected
+    return out, rejected, np.stack(kps) if kps else np.zeros((0, 25, 3))

@@ -6,9 +6,12 @@ weights (batch-norm running statistics excluded). Adam. Schedule: the head alone
 mode, so its pooled features are computed once), then the whole network (train-mode batch
 norm) for 2 epochs at each of 5e-5, 1e-5, 1e-6, 1e-7. §9.2 starts from ImageNet weights; a
 network without them (the shipped demo, trained on rendered bodies only) may first train the
-whole network from scratch for ``scratch_epochs`` at ``scratch_lr`` — an addition to §9.2,
-off by default. A fraction of the crops is held out; the snapshot with the best held-out loss
-is kept.
+whole network from scratch for ``scratch_epochs`` at ``scratch_lr`` (cosine-decayed over the
+stage's epochs) — an addition to §9.2, off by default. That stage may also regress auxiliary
+targets per crop (``aux_targets``, e.g. measurements of the body in the crop) through a
+throw-away linear head, weighted by ``aux_weight``: denser supervision than the one label bit,
+standing in for what ImageNet pre-training gives the §9.2 backbone. A fraction of the crops
+is held out; the snapshot with the best held-out loss is kept.
 """
 
 from __future__ import annotations
@@ -29,7 +32,17 @@ import optax
 from jaxtyping import Array, Float, Int
 
 from ..vposer._network import Linear
-from ._network import CLASSES, INPUT_SIZE, ResNetParams, features, init, logits, logits_train
+from ._network import (
+    CLASSES,
+    INPUT_SIZE,
+    ResNetParams,
+    _backbone,
+    features,
+    init,
+    init_head,
+    logits,
+    logits_train,
+)
 from ._network import preprocess as _preprocess
 
 __all__ = ["TrainConfig", "TrainResult", "train", "classifier_loss", "load_crop_folder",
@@ -48,6 +61,7 @@ class TrainConfig:
     epochs_per_lr: int = 2
     scratch_lr: float = 1e-3
     scratch_epochs: int = 0
+    aux_weight: float = 1.0  # weight of the auxiliary regression in the scratch stage
     batch_size: int = 32
     weight_decay: float = 1e-4  # λ of the L2 term
     val_fraction: float = 0.1
@@ -168,6 +182,44 @@ def _head_step(
     return eqx.apply_updates(fc, jax.tree_util.tree_map(lambda a: -lr * a, u)), s, loss
 
 
+def _aux_loss(
+    model: tuple[ResNetParams, Linear],
+    images: Array,
+    labels: Array,
+    targets: Array,
+    weight_decay: Array,
+    aux_weight: Array,
+) -> tuple[Array, ResNetParams]:
+    """Scratch-stage objective: the §9.2 loss plus ``aux_weight`` × the mean squared error of
+    the auxiliary head over the finite entries of ``targets``."""
+    params, head = model
+    pooled, updated = _backbone(params, images, train=True)
+    ok = jnp.isfinite(targets)
+    err = jnp.where(ok, head(pooled) - jnp.where(ok, targets, 0.0), 0.0)
+    mse = jnp.sum(err**2) / jnp.maximum(jnp.sum(ok), 1)
+    ce = _ce(params.fc(pooled), labels)
+    return ce + aux_weight * mse + 0.5 * weight_decay * _l2(params), updated
+
+
+@eqx.filter_jit
+def _aux_step(
+    m: tuple[ResNetParams, Linear],
+    s: Any,
+    x: Array,
+    y: Array,
+    t: Array,
+    lr: Array,
+    wd: Array,
+    aw: Array,
+) -> tuple[tuple[ResNetParams, Linear], Any, Array]:
+    """One Adam step of the whole network and the auxiliary head (train-mode batch norm)."""
+    (loss, upd), g = eqx.filter_value_and_grad(_aux_loss, has_aux=True)(m, x, y, t, wd, aw)
+    u, s = _ADAM.update(g, s, eqx.filter(m, eqx.is_inexact_array))
+    u = jax.tree_util.tree_map(lambda a: -lr * a, u)
+    p, head = eqx.apply_updates(m, u)
+    return (_keep_running(p, upd), head), s, loss
+
+
 _features = eqx.filter_jit(features)
 
 
@@ -185,6 +237,7 @@ def train(
     config: TrainConfig = TrainConfig(),
     *,
     init_params: ResNetParams | None = None,
+    aux_targets: np.ndarray | None = None,
     out: str | os.PathLike[str] | None = None,
     progress: bool = False,
     log: Callable[[str], None] | None = None,
@@ -193,7 +246,9 @@ def train(
     1 female), following the §9.2 schedule of the module docstring.
 
     ``init_params`` (e.g. :func:`jsmplx.gender.load_imagenet`) start the training; otherwise a
-    random ResNet-18 of ``config.width``. Each epoch ends with an eval-mode pass over the held-out
+    random ResNet-18 of ``config.width``. ``aux_targets`` ``(N, K)`` (NaN where unknown) are
+    regressed in the scratch stage only; with ``config.flip`` they must not change under a
+    horizontal flip of the crop. Each epoch ends with an eval-mode pass over the held-out
     crops; the best snapshot is returned (and saved to ``out`` as it improves). Runs eagerly, one
     jitted step per batch.
     """
@@ -211,6 +266,8 @@ def train(
     if len(tr_i) < 2:
         raise ValueError("not enough crops to train (need at least 3)")
     x_val, y_val = images[val_i], labels[val_i]
+    if aux_targets is not None:
+        aux_targets = np.asarray(aux_targets, np.float32).reshape(len(images), -1)
     key = jax.random.PRNGKey(config.seed)
     params = init_params if init_params is not None else init(key, config.width)
     bs = min(config.batch_size, len(tr_i))
@@ -264,8 +321,33 @@ def train(
                 tot += float(loss)
             end_epoch(stage, lr, tot / len(order))
 
-    if config.scratch_epochs:
-        full_stage((config.scratch_lr,), config.scratch_epochs, "scratch")
+    def scratch_stage() -> None:
+        nonlocal params
+        assert aux_targets is not None
+        head = init_head(jax.random.fold_in(key, 1), params.fc.weight.shape[1],
+                         aux_targets.shape[1])  # fmt: skip
+        model = (params, head)
+        state = _ADAM.init(eqx.filter(model, eqx.is_inexact_array))
+        epochs = config.scratch_epochs
+        for e in range(epochs):
+            lr = config.scratch_lr * 0.5 * (1.0 + math.cos(math.pi * e / epochs))
+            tot = 0.0
+            order = _batches(rng, len(tr_i), bs)
+            for idx in order:
+                x, y = batch(idx)
+                t = jnp.asarray(aux_targets[tr_i[idx]])
+                model, state, loss = _aux_step(model, state, x, y, t, num(lr), num(wd),
+                                               num(config.aux_weight))  # fmt: skip
+                tot += float(loss)
+            params = model[0]
+            end_epoch("scratch", lr, tot / len(order))
+
+    if config.scratch_epochs and aux_targets is not None:
+        scratch_stage()
+    elif config.scratch_epochs:
+        n = config.scratch_epochs
+        lrs = tuple(config.scratch_lr * 0.5 * (1.0 + math.cos(math.pi * e / n)) for e in range(n))
+        full_stage(lrs, 1, "scratch")
 
     # Head alone: the frozen backbone in eval mode, its features computed once (of the crops
     # and of their mirror images, one of the two drawn per sample and step when flipping).
