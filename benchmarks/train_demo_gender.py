@@ -1,16 +1,20 @@
 """Train the demonstration gender classifier shipped as ``jsmplx/data/gender_demo.npz``.
 
 No licensed data and no ImageNet weights can ship, so the demo is a *narrow* ResNet-18 (stem
-width 8 instead of 64: the same 18-layer topology with 1/8 of the channels, ~1/64 of the
+width 4 instead of 64: the same 18-layer topology with 1/16 of the channels, ~1/256 of the
 weights) trained on rendered crops of the male and female procedural bodies
 (:func:`jsmplx.gender.render_crops`: random poses, shapes, cameras, lighting, clothing colours
 and backgrounds; §9.1 crop criteria). Training follows §9.2 (head alone 2 epochs at each of
 1e-3..1e-6, then the whole net 2 epochs at each of 5e-5..1e-7, Adam, cross-entropy + L2), after
-a from-scratch stage of the whole network that stands in for the ImageNet initialisation.
-Held-out crops come from other seeds (other bodies, poses and cameras); the script reports the
-held-out accuracy, the share accepted at confidence 0.9 and the accuracy among those.
+a from-scratch stage of the whole network that stands in for the ImageNet initialisation: the
+same loss plus the regression of body measurements in the crop (:func:`body_measurements`,
+from the renders' exact keypoints) through a throw-away linear head, with a cosine-decayed
+learning rate. Held-out crops come from other seeds (other bodies, poses and cameras); the
+script reports, overall and per gender, the held-out accuracy, the share accepted at
+confidence 0.9 and the accuracy among those, with the classifier file it replaces evaluated on
+the same crops as the baseline.
 
-    python -m benchmarks.train_demo_gender [--frames 350 --test-frames 120 --width 8]
+    python -m benchmarks.train_demo_gender [--frames 1500 --test-frames 300 --width 4]
 """
 
 from __future__ import annotations
@@ -66,9 +70,9 @@ def make_data(frames: int, seed: int) -> tuple[np.ndarray, np.ndarray, int, np.n
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "jsmplx" / "data" / "gender_demo.npz"))
-    ap.add_argument("--frames", type=int, default=350, help="training renders per gender")
-    ap.add_argument("--test-frames", type=int, default=120, help="held-out renders per gender")
-    ap.add_argument("--width", type=int, default=8)
+    ap.add_argument("--frames", type=int, default=1500, help="training renders per gender")
+    ap.add_argument("--test-frames", type=int, default=300, help="held-out renders per gender")
+    ap.add_argument("--width", type=int, default=4)
     ap.add_argument("--scratch-epochs", type=int, default=10)
     ap.add_argument("--scratch-lr", type=float, default=2e-3)
     ap.add_argument("--batch-size", type=int, default=32)

@@ -264,6 +264,37 @@ def test_cli_train_on_a_crop_folder(tmp_path, capsys) -> None:
         assert not np.array_equal(np.asarray(last.fc.weight), np.asarray(init.fc.weight))
 
 
+def test_scratch_stage_auxiliary_regression() -> None:
+    """The scratch stage's objective is the §9.2 loss plus ``aux_weight`` × the mean squared
+    error over the finite auxiliary targets (checked against ``classifier_loss`` with targets
+    off the auxiliary head by a known amount); its learning rate follows the cosine decay."""
+    from jsmplx.gender._train import _aux_loss
+
+    x, y = _toy(4, np.random.default_rng(5))
+    xs, ys = gender.preprocess(x), jnp.asarray(y, jnp.int32)
+    params = gender.init(jax.random.PRNGKey(1), 2)
+    head = gender.replace_head(params, jax.random.PRNGKey(2), num_classes=3).fc
+    wd, aw = jnp.asarray(1e-3), jnp.asarray(0.7)
+    ref = gender.classifier_loss(params, xs, ys, 1e-3)[0]
+    with_aux = gender.ResNetParams(params.conv1, params.bn1, params.layers, head)
+    t = np.asarray(gender.logits_train(with_aux, xs)[0]) + 0.5  # head(features) + 0.5
+    t[0, 1] = t[2, 0] = np.nan  # unknown entries are left out of the mean
+    got = _aux_loss((params, head), xs, ys, jnp.asarray(t), wd, aw)[0]
+    np.testing.assert_allclose(got, ref + 0.7 * 0.25, rtol=1e-6)
+    none = _aux_loss((params, head), xs, ys, jnp.full((4, 3), jnp.nan), wd, aw)[0]
+    np.testing.assert_allclose(none, ref, rtol=1e-7)
+    cfg = gender.TrainConfig(width=2, epochs_per_lr=1, head_lrs=(1e-2,), full_lrs=(),
+                             scratch_epochs=2, scratch_lr=1e-2, batch_size=4,
+                             val_fraction=0.25)  # fmt: skip
+    x8, y8 = _toy(8, np.random.default_rng(6))
+    aux = np.random.default_rng(7).normal(size=(8, 3))
+    res = gender.train(x8, y8, cfg, init_params=params, aux_targets=aux)
+    assert [(h["stage"], h["lr"]) for h in res.history] == [
+        ("scratch", 1e-2), ("scratch", 5e-3), ("head", 1e-2)]  # cos(0), cos(π/2)  # fmt: skip
+    moved = np.asarray(res.last_params.layers[0][0].conv1.weight)
+    assert not np.array_equal(moved, np.asarray(params.layers[0][0].conv1.weight))
+
+
 @pytest.fixture(scope="module")
 def labelled_folder(tmp_path_factory) -> pathlib.Path:
     """Two frames of the male body, one of the female, in the data-folder layout, rendered as

@@ -44,7 +44,7 @@ __all__ = [
 GENERATOR_VERSION = "2"
 #: Version of the male / female bodies derived from the neutral one (``gendered_arrays``);
 #: their files store ``f"{GENERATOR_VERSION}.g{GENDER_VERSION}"``.
-GENDER_VERSION = "2"
+GENDER_VERSION = "3"
 
 #: Official SMPL-X face count; the decimation aims at it so timings transfer.
 TARGET_FACES = 20908

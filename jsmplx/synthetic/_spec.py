@@ -284,12 +284,12 @@ GENDER_SPECS: dict[str, BodySpec] = {
     "neutral": BodySpec(),
     "male": BodySpec(
         stature=1.78, leg_length=0.85, torso_length=0.535, shoulder_width=0.42,
-        hip_width=0.148, arm_length=0.535, girth=1.08, chest_depth=1.06, belly=0.95,
+        hip_width=0.148, arm_length=0.535, girth=1.15, chest_depth=1.06, belly=0.95,
         head_size=1.01,
     ),
     "female": BodySpec(
         stature=1.63, leg_length=0.875, torso_length=0.495, shoulder_width=0.30,
-        hip_width=0.21, arm_length=0.48, girth=0.93, chest_depth=1.30, belly=1.0,
+        hip_width=0.22, arm_length=0.48, girth=0.88, chest_depth=1.30, belly=1.0,
         head_size=0.98,
     ),
 }  # fmt: skip
