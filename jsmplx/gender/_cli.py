@@ -66,8 +66,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     t.add_argument("--width", type=int, default=64,
                    help="stem width of a randomly initialised net (64 = ResNet-18)")  # fmt: skip
     t.add_argument("--scratch-epochs", type=int, default=0,
-                   help="epochs of the whole net at --scratch-lr before §9.2 (for nets "
-                   "without ImageNet weights; default 0)")  # fmt: skip
+                   help="epochs of the whole net before §9.2, the learning rate "
+                   "cosine-decayed from --scratch-lr (for nets without ImageNet weights; "
+                   "default 0)")  # fmt: skip
     t.add_argument("--scratch-lr", type=float, default=1e-3)
     t.add_argument("--epochs-per-lr", type=int, default=2)
     t.add_argument("--head-lrs", type=float, nargs="+", default=[1e-3, 1e-4, 1e-5, 1e-6],
