@@ -3,23 +3,25 @@
 The same synthetic frames (:func:`jsmplx.make_eval_set`: procedural body of official size,
 several focal lengths) are observed by a detector of each format of :mod:`jsmplx.keypoints`:
 its keypoints are placed on the true body where that detector puts them
-(:func:`jsmplx.keypoints.detector_points`; COCO hips on the hip surface,
-:func:`jsmplx.keypoints.lateral_hip_vertices`), projected exactly (confidence 1, 0 outside
-the image), converted to the SMPLify-X targets by the format's mapping
-(:func:`jsmplx.keypoints.to_targets`) and fitted by one compiled :func:`jsmplx.fit` program.
+(:func:`jsmplx.keypoints.detector_points`; COCO hips, also those of OpenPose's COCO-18 model,
+on the hip surface, :func:`jsmplx.keypoints.lateral_hip_vertices`), projected exactly
+(confidence 1, 0 outside the image), converted to the SMPLify-X targets by the format's
+mapping (:func:`jsmplx.keypoints.to_targets`) and fitted by :func:`jsmplx.fit` with the
+format's problem (:func:`jsmplx.keypoints.format_problem`: surface hips fitted to their
+surface vertices), the library's default search and stopping (``--iters`` caps the stages).
 The baseline in the same run is the OpenPose path: the exact OpenPose targets of the set.
 Reported: body PA-MPJPE (the 22 body joints, similarity-aligned, mm), mean and median over the
-frames, the ratio of the mean to the OpenPose path's and the median per-frame difference. Also
-an ablation of the weight of the mid-hip point derived from two hips
-(:data:`jsmplx.keypoints.MIDHIP_WEIGHT`).
+frames, the ratio of the mean to the OpenPose path's and the median per-frame difference.
+Ablations: the surface hips not fitted (the problem of the OpenPose path, where hips have no
+weight), and a detector that puts the hips elsewhere on the surface than the fitter assumes
+(``lateral_hip_vertices`` 2 cm and 7 cm below the hip joint instead of 4 cm).
 
-    python -m benchmarks.formats [--quick] [--frames N] [--iters N] [--no-write]
+    python -m benchmarks.formats [--quick] [--frames N] [--iters N] [--no-write] [--no-ablation]
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import jax.numpy as jnp
@@ -60,6 +62,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--iters", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-write", action="store_true", help="do not append to RESULTS.md")
+    ap.add_argument("--no-ablation", action="store_true", help="skip the mid-hip ablation rows")
     args = ap.parse_args(argv)
     n = args.frames or (4 if args.quick else 12)
     iters = args.iters or (10 if args.quick else 30)
@@ -69,38 +72,42 @@ def main(argv: list[str] | None = None) -> dict:
     prior = jsmplx.BodyPrior(kind="vposer", vposer=vposer.load_demo())
     es = jsmplx.make_eval_set(n, seed=args.seed)
     v_rest = np.asarray(model.v_template)
-    hip_ids = keypoints.lateral_hip_vertices(v_rest, np.asarray(model.j_regressor) @ v_rest)
+    j_rest = np.asarray(model.j_regressor) @ v_rest
+    hip_ids = keypoints.lateral_hip_vertices(v_rest, j_rest)
     opts = fit_options(iters, use_collision=False)
     problem = jsmplx.make_problem(model, prior)
 
-    def run(targets: np.ndarray) -> np.ndarray:
+    def run(targets: np.ndarray, prob: jsmplx.FitProblem) -> np.ndarray:
         res = jsmplx.fit(model, targets, es.image_sizes, prior=prior,
                          focal_lengths=es.focal_lengths, options=opts, batch_size=n,
-                         problem=problem)  # fmt: skip
+                         problem=prob)  # fmt: skip
         return body_error_mm(res, es)
 
     rows: list[tuple[str, str, np.ndarray]] = []
     t0 = time.perf_counter()
-    base_err = run(es.targets_exact)
+    base_err = run(es.targets_exact, problem)
     rows.append(("OpenPose path (baseline)", "BODY_25 + hands + face, exact", base_err))
     print(f"baseline: {rows[-1][2].mean():.1f} mm ({time.perf_counter() - t0:.0f} s)", flush=True)
     for name in FORMATS:
         fmt = keypoints.get_format(name)
         det = detections(es, fmt, hip_ids)
-        rows.append((name, fmt.description, run(keypoints.to_targets(det, fmt))))
+        fitted = keypoints.format_problem(problem, fmt)
+        rows.append((name, fmt.description, run(keypoints.to_targets(det, fmt), fitted)))
         print(f"{name}: {rows[-1][2].mean():.1f} mm", flush=True)
-    for name in ("openpose18", "coco17", "coco_wholebody133"):
+    ablations = [] if args.no_ablation else [
+        (name, "surface hips not fitted", hip_ids, problem)
+        for name in ("openpose18", "coco17", "coco_wholebody133")
+    ] + [
+        ("coco17", f"detector hips {d * 100:g} cm below the hip joint (fitter: 4 cm)",
+         keypoints.lateral_hip_vertices(v_rest, j_rest, drop=d), None)
+        for d in (0.02, 0.07)
+    ]  # fmt: skip
+    for name, what, det_ids, prob in ablations:
         fmt = keypoints.get_format(name)
-        (w_mid,) = [w for s, _, _, w in fmt.derived if s == 8]
-        other = 0.0 if w_mid > 0 else 1.0
-        ablated = dataclasses.replace(
-            fmt,
-            name=f"{name}, mid-hip weight {other:g} (registry: {w_mid:g})",
-            derived=tuple((s, i, j, other if s == 8 else w) for s, i, j, w in fmt.derived),
-        )
-        det = detections(es, fmt, hip_ids)
-        rows.append((ablated.name, "ablation", run(keypoints.to_targets(det, ablated))))
-        print(f"{ablated.name}: {rows[-1][2].mean():.1f} mm", flush=True)
+        det = detections(es, fmt, det_ids)
+        prob = keypoints.format_problem(problem, fmt) if prob is None else prob
+        rows.append((f"{name}, ablation", what, run(keypoints.to_targets(det, fmt), prob)))
+        print(f"{name} ({what}): {rows[-1][2].mean():.1f} mm", flush=True)
 
     base = rows[0][2].mean()
     lines = ["| format | keypoints used | body PA-MPJPE mean (mm) | median (mm) | mean / OpenPose "
@@ -118,9 +125,12 @@ def main(argv: list[str] | None = None) -> dict:
         f"{n} synthetic frames of the fixed evaluation set (seed {args.seed}, focal lengths "
         f"{sorted(set(es.focal_lengths.tolist()))} px, 640×640), procedural body (official "
         f"size), float32, demo VPoser, no collision term, {budget}. "
-        "Each format's detector places its keypoints on the true body (COCO hips on the hip "
-        f"surface, vertices {hip_ids}), projected exactly; weight of the mid-hip derived from "
-        f"two hips: {keypoints.MIDHIP_WEIGHT}. Per-frame errors vary a lot (depth "
+        "Each format's detector places its keypoints on the true body (COCO and OpenPose "
+        f"COCO-18 hips on the hip surface, vertices {hip_ids}), projected exactly; the surface "
+        f"hips are fitted to those vertices (weight {keypoints.SURFACE_HIP_WEIGHT}); weight of "
+        f"the mid-hip derived from two hips: {keypoints.MIDHIP_WEIGHT}; search: "
+        f"{opts.hypotheses} hypotheses, {opts.keep} kept after stage {opts.prune_after}. "
+        "Per-frame errors vary a lot (depth "
         "ambiguities of single views), so the table also gives the median and the paired "
         "per-frame difference to the OpenPose path.\n\n" + "\n".join(lines) + "\n\n"
         f"Wall time {wall:.0f} s; load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} "
@@ -128,7 +138,8 @@ def main(argv: list[str] | None = None) -> dict:
     )  # fmt: skip
     print(body)
     if not args.no_write:
-        append_results("Keypoint formats: body accuracy per format", body, command_line("formats"))
+        append_results("Keypoint formats: surface hips, body accuracy per format", body,
+                       command_line("formats"))  # fmt: skip
     return {name: float(err.mean()) for name, _, err in rows}
 
 

@@ -13,14 +13,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from . import _backend, openpose
+from . import _backend, keypoints, openpose
 from . import vposer as _vposer
 from ._camera import project
 from ._config import FitConfig
 from ._data import Batch
 from ._fit import FitOptions, fit, self_collision
 from ._model import load_model
-from ._objective import BodyPrior, make_problem, schedule_from_config
+from ._objective import BodyPrior, FitProblem, make_problem, mesh_points, schedule_from_config
 from ._pipeline import EngineOptions, PersonResult
 from .priors import load_gmm
 
@@ -103,29 +103,21 @@ class SMPLifyXEngine:
             collision=collision,
         )
         self.joint_map = openpose.model_joint_map(self.model.kind, self.model.use_face_contour)
+        self._problems: dict[str, FitProblem] = {}
 
     def fit_batch(self, batch: Batch) -> Sequence[PersonResult]:
         """Fit the real slots of ``batch`` (padding is handled by :func:`jsmplx._fit.fit`)."""
         n = batch.n_valid
         cfg = self.options.config
-        out = fit(
-            self.model,
-            batch.keypoints[:n],
-            batch.image_size[:n].astype(np.float64),
-            prior=self.prior,
-            focal_lengths=cfg.focal_length,
-            schedule=self.schedule,
-            options=self.fit_options,
-            batch_size=batch.batch_size,
-            problem=self.problem,
-        )
+        out, problems = self._fit_by_format(batch)
         faces = np.asarray(self.model.faces)
         results = []
         for i in range(n):
             t = out["var_transl"][i]
             center = batch.image_size[i].astype(np.float64) / 2.0
             joints_cam = out["joints"][i]
-            mapped = joints_cam[np.maximum(self.joint_map, 0)]
+            pts = mesh_points(problems[i], joints_cam, out["vertices"][i])
+            mapped = pts[np.asarray(problems[i].joint_map)]
             j2d = np.asarray(project(mapped, cfg.focal_length, center, np.zeros(3)))
             finite = bool(np.isfinite(out["loss"][i]))
             results.append(
@@ -170,6 +162,50 @@ class SMPLifyXEngine:
                 )
             )
         return results
+
+    def problem_for(self, fmt: str) -> FitProblem:
+        """The fit problem of keypoint format ``fmt``: the engine's problem with that format's
+        surface keypoints fitted to surface points (:func:`jsmplx.keypoints.format_problem`;
+        COCO hips), built once per format."""
+        if fmt not in self._problems:
+            known = fmt in keypoints.FORMATS
+            self._problems[fmt] = keypoints.format_problem(self.problem, fmt) if known else (
+                self.problem
+            )  # fmt: skip
+        return self._problems[fmt]
+
+    def _fit_by_format(self, batch: Batch) -> tuple[dict, list[FitProblem]]:
+        """:func:`jsmplx._fit.fit` of the real slots, one call per keypoint format (persons
+        are fitted one per compiled call, so grouping does not change a result); the outputs
+        merged back into slot order, and each slot's problem."""
+        n = batch.n_valid
+        cfg = self.options.config
+        fmts = [str(getattr(r.raw, "keypoint_format", "") or "openpose25") for r in batch.rows]
+        merged: dict = {}
+        for fmt in dict.fromkeys(fmts):
+            idx = np.asarray([i for i in range(n) if fmts[i] == fmt])
+            out = fit(
+                self.model,
+                batch.keypoints[idx],
+                batch.image_size[idx].astype(np.float64),
+                prior=self.prior,
+                focal_lengths=cfg.focal_length,
+                schedule=self.schedule,
+                options=self.fit_options,
+                batch_size=batch.batch_size,
+                problem=self.problem_for(fmt),
+            )
+            if len(idx) == n:
+                merged = out
+                break
+            for k, v in out.items():
+                if isinstance(v, np.ndarray):
+                    merged.setdefault(k, np.zeros((n, *v.shape[1:]), v.dtype))[idx] = v
+                else:
+                    dst = merged.setdefault(k, [None] * n)
+                    for j, i in enumerate(idx):
+                        dst[i] = v[j]
+        return merged, [self.problem_for(f) for f in fmts]
 
 
 def make_engine(options: EngineOptions) -> SMPLifyXEngine:

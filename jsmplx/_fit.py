@@ -42,13 +42,13 @@ from ._objective import (
     camera_objective,
     default_schedule,
     make_problem,
+    model_points,
     objective,
     pair_mesh,
     stage,
 )
 from ._rotations import matrix_to_axis_angle, rodrigues
 from ._solver import DEFAULT_METHOD, SolveStats, minimize
-from ._subset import forward_joints
 
 __all__ = [
     "FitOptions",
@@ -411,7 +411,7 @@ def _start_row(
     if body0 is not None:
         v = eqx.tree_at(lambda t: t.body, v, body0.astype(dt))
     params, _ = body_params(problem, v)
-    rest = forward_joints(problem.joints, params)  # zero orientation and translation
+    rest = model_points(problem, params)  # zero orientation and translation
     j_mean = rest[problem.joint_map[:25]]
     depth = estimate_depth(j_mean, data.keypoints[:25], data.confidence[:25], data.focal_length)
     data = eqx.tree_at(lambda d: d.init_depth, data, depth.astype(dt))

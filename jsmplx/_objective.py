@@ -28,7 +28,6 @@ from ._rotations import rodrigues
 from ._subset import (
     JointsModel,
     VertexSubset,
-    forward_joints,
     gather_vertices,
     joints_from_state,
     joints_model,
@@ -54,6 +53,10 @@ __all__ = [
     "camera_objective",
     "PairMesh",
     "pair_mesh",
+    "SurfaceTargets",
+    "with_surface_targets",
+    "model_points",
+    "mesh_points",
 ]
 
 # The published 5-stage schedule (REFERENCE §6).
@@ -171,9 +174,27 @@ class BodyPrior(eqx.Module):
         return int(self.vposer.dec_fc1.weight.shape[-1]) if self.kind == "vposer" else 63
 
 
+class SurfaceTargets(eqx.Module):
+    """Targets fitted to points of the body's surface rather than to joints (a detector's
+    surface keypoint, e.g. a COCO hip): ``S`` points, each the barycentric combination
+    ``Σ_c b_sc · v(i_sc)`` of three posed vertices (one vertex: ids ``(i, i, i)``, weights
+    ``(1, 0, 0)``; a vertex pair's midpoint: ``(i, j, j)``, ``(½, ½, 0)``), the same
+    construction as the model's face landmarks (REFERENCE §3 step 6). Only the ``M`` distinct
+    vertices are gathered and posed (:func:`jsmplx._subset.pose_subset`); ``corners`` index
+    them, ``vertex_ids`` are their ids in the full mesh."""
+
+    vertices: VertexSubset
+    vertex_ids: Int[Array, " M"]
+    corners: Int[Array, "S 3"]
+    bary: Float[Array, "S 3"]
+
+
 class FitProblem(eqx.Module):
     """Everything constant across the frames of a fit: the model (full and joints-only), the
-    body prior, the target→joint map, the base joint weights and the collision set-up."""
+    body prior, the target→joint map, the base joint weights and the collision set-up.
+
+    ``joint_map`` indexes :func:`model_points`: the model's output joints, then the points of
+    ``surface`` (:func:`with_surface_targets`; ``None``: every target is a joint)."""
 
     model: SMPLXModel
     joints: JointsModel
@@ -185,6 +206,7 @@ class FitProblem(eqx.Module):
     rho: float = eqx.field(static=True, default=100.0)
     depth_weight: float = eqx.field(static=True, default=100.0)
     collision: Any = None  # a jsmplx.collision.SelfCollision (or None)
+    surface: SurfaceTargets | None = None
 
 
 def make_problem(
@@ -275,7 +297,14 @@ def data_term(
 ) -> Float[Array, ""]:
     """Reprojection term ``(data_w)² Σ_i (w_i c_i)² Σ_{x,y} GMoF(Π(J_i) − x_i)`` with
     ``data_w = λ_data · 1000 / H`` and per-target weights: 1 for body keypoints (0 for Neck,
-    hips), ``hand_joints`` for hands, ``face_joints`` for the face."""
+    hips), ``hand_joints`` for hands, ``face_joints`` for the face. ``joints``: the points of
+    :func:`model_points` (output joints, then the problem's surface points)."""
+    need = problem.model.num_output_joints
+    if problem.surface is not None:
+        need += problem.surface.corners.shape[0]
+    if joints.shape[0] != need:
+        raise ValueError(f"data_term needs the {need} points of model_points (output joints "
+                         f"and surface targets), got {joints.shape[0]}")  # fmt: skip
     zero = jnp.zeros(3, joints.dtype)
     proj = project(joints[problem.joint_map], data.focal_length, data.center, zero)
     jw = problem.base_weights * jnp.where(
@@ -371,6 +400,7 @@ def objective(
     terms = prior_terms(problem, v, pose63, w)
     state = pose_state(problem.joints, params)
     joints = joints_from_state(problem.joints, state, pose_subset(state, problem.joints.vertices))
+    joints = _with_surface(problem, state, joints)
     terms["collision"] = jnp.zeros((), joints.dtype)
     if with_collision and problem.collision is not None:
         coll = problem.collision
@@ -396,16 +426,17 @@ def camera_objective(
     ``(1000 / H)²`` plus ``depth_weight² (t_z − t_z,init)²`` (SMPLify-X camera initialisation).
     Undetected targets (confidence 0) are left out.
 
-    ``rest_joints``: optional model joints of ``v`` with zero global orientation and
+    ``rest_joints``: optional :func:`model_points` of ``v`` with zero global orientation and
     translation (the camera stage keeps the body fixed, so they can be computed once). The
     joints are then ``R(θ₀)(J − J₀) + J₀ + t`` with ``J₀`` the root joint: in LBS the root
-    rotation acts rigidly about the root joint, so this equals the full forward pass exactly
-    (for the skeleton joints used here) and costs a 3×3 product instead of a body."""
+    rotation acts rigidly about the root joint (on joints and, the skinning weights summing to
+    one, on vertices), so this equals the full forward pass exactly and costs a 3×3 product
+    instead of a body."""
     idx = np.asarray(CAMERA_INIT_TARGETS)
     jm = problem.joint_map[idx]
     if rest_joints is None:
         params, _ = body_params(problem, v)
-        joints = forward_joints(problem.joints, params)[jm]
+        joints = model_points(problem, params)[jm]
     else:
         root = rest_joints[0]
         rot = rodrigues(v.global_orient)
@@ -416,3 +447,81 @@ def camera_objective(
     reproj = dw**2 * jnp.sum(seen[:, None] * (data.keypoints[idx] - proj) ** 2)
     depth = problem.depth_weight**2 * (v.transl[2] - data.init_depth) ** 2
     return reproj + depth, {"data": reproj, "depth": depth}
+
+
+def with_surface_targets(
+    problem: FitProblem,
+    rows: tuple[int, ...],
+    vertex_ids: Int[np.ndarray, "S 3"],
+    bary: Float[np.ndarray, "S 3"],
+    weights: tuple[float, ...] | None = None,
+) -> FitProblem:
+    """``problem`` with target ``rows[s]`` fitted to surface point ``s`` (numpy, outside
+    ``jit``): the barycentric combination ``bary[s]`` of the posed vertices ``vertex_ids[s]``
+    (:class:`SurfaceTargets`). The data term then projects that point instead of a joint (the
+    same robust GMoF term, REFERENCE §6); the row's base weight becomes ``weights[s]``
+    (default 1, also where ``ignore_targets`` had zeroed it: the row now means a surface
+    point, not the joint whose definition differed)."""
+    ids = np.asarray(vertex_ids, np.int64).reshape(len(rows), 3)
+    b = np.asarray(bary, np.float64).reshape(len(rows), 3)
+    if ids.min(initial=0) < 0 or ids.max(initial=0) >= problem.model.num_vertices:
+        raise ValueError(
+            f"surface target vertex ids out of range 0..{problem.model.num_vertices - 1}"
+        )
+    if not np.allclose(b.sum(-1), 1.0):
+        raise ValueError("surface target barycentric weights must sum to 1 per point")
+    uniq, local = np.unique(ids, return_inverse=True)
+    model = problem.model
+    dt = model.v_template.dtype
+    surface = SurfaceTargets(
+        vertices=gather_vertices(model, jnp.asarray(uniq, jnp.int32)),
+        vertex_ids=jnp.asarray(uniq, jnp.int32),
+        corners=jnp.asarray(local.reshape(ids.shape), jnp.int32),
+        bary=jnp.asarray(b, dt),
+    )
+    jmap = np.array(problem.joint_map)
+    base = np.array(problem.base_weights)
+    w = np.ones(len(rows)) if weights is None else np.asarray(weights, np.float64)
+    for s, r in enumerate(rows):
+        jmap[r] = model.num_output_joints + s
+        base[r] = w[s]
+    return eqx.tree_at(
+        lambda p: (p.joint_map, p.base_weights, p.surface),
+        problem,
+        (jnp.asarray(jmap, jnp.int32), jnp.asarray(base, dt), surface),
+        is_leaf=lambda x: x is None,
+    )
+
+
+def _with_surface(problem: FitProblem, state: Any, joints: Array) -> Array:
+    """The output ``joints``, then the problem's surface points posed by ``state``."""
+    sf = problem.surface
+    if sf is None:
+        return joints
+    verts = pose_subset(state, sf.vertices)
+    pts = jnp.einsum("scd,sc->sd", verts[sf.corners], sf.bary)
+    return jnp.concatenate([joints, pts], axis=0)
+
+
+def model_points(problem: FitProblem, params: SMPLXParams) -> Float[Array, "N 3"]:
+    """The points ``problem.joint_map`` indexes: ``forward(...).joints`` (REFERENCE §2 order),
+    then the surface points of ``problem.surface`` (barycentric combinations of posed
+    vertices), evaluated on the gathered vertex subsets only."""
+    state = pose_state(problem.joints, params)
+    joints = joints_from_state(problem.joints, state, pose_subset(state, problem.joints.vertices))
+    return _with_surface(problem, state, joints)
+
+
+def mesh_points(
+    problem: FitProblem, joints: Float[Array, "*B J 3"], vertices: Float[Array, "*B V 3"]
+) -> Float[Array, "*B N 3"]:
+    """:func:`model_points` from a full forward pass (output ``joints`` and posed ``vertices``,
+    numpy or jax, any leading axes): the points every target is fitted to are then
+    ``mesh_points(...)[..., joint_map, :]``."""
+    sf = problem.surface
+    if sf is None:
+        return joints
+    xp = np if isinstance(vertices, np.ndarray) else jnp
+    ids = np.asarray(sf.vertex_ids)[np.asarray(sf.corners)]
+    pts = xp.einsum("...scd,sc->...sd", vertices[..., ids, :], xp.asarray(np.asarray(sf.bary)))
+    return xp.concatenate([joints, pts.astype(joints.dtype)], axis=-2)

@@ -15,16 +15,23 @@ midpoint of two keypoints. Facts used, with sources:
 * **OpenPose COCO-18** (the older ``COCO`` model of OpenPose, same document and
   ``POSE_COCO_BODY_PARTS`` of ``poseParameters.hpp``): Nose, Neck, RShoulder, RElbow, RWrist,
   LShoulder, LElbow, LWrist, RHip, RKnee, RAnkle, LHip, LKnee, LAnkle, REye, LEye, REar, LEar;
-  no MidHip and no feet. OpenPose's neck is the midpoint of the COCO shoulders (maintainer's
-  answer in openpose issue #1537); BODY_25's MidHip is the same construction on the hips
-  (also the common convention, e.g. Pose2Mesh issues #16 / #28), so a COCO-layout MidHip is
-  derived as the midpoint of the two hips — drawn, but not fitted (:data:`MIDHIP_WEIGHT`).
+  no MidHip and no feet. The model was trained on the COCO keypoint annotations (OpenPose's
+  ``doc/02_output.md``; Cao et al., "OpenPose", TPAMI 2019, §5), so its hips are COCO hips
+  (surface points, below) and are fitted as such. OpenPose's neck is the midpoint of the COCO
+  shoulders (maintainer's answer in openpose issue #1537); BODY_25's MidHip is the same
+  construction on the hips (also the common convention, e.g. Pose2Mesh issues #16 / #28), so
+  a COCO-layout MidHip is derived as the midpoint of the two hips — drawn, but not fitted
+  (:data:`MIDHIP_WEIGHT`).
 * **COCO-17** (MMPose ``configs/_base_/datasets/coco.py``; REFERENCE §10): nose, left/right
   eye, left/right ear, shoulders, elbows, wrists, hips, knees, ankles, each pair left first.
   COCO hips are annotated on the body's surface, lower and more lateral than the SMPL-X hip
-  joints: like OpenPose's hips they get **zero data weight** (they only enter the camera
-  initialisation of SMPLify-X, through the torso edge lengths), and their midpoint, unlike
-  OpenPose's MidHip, does not stand for the SMPL-X pelvis (weight :data:`MIDHIP_WEIGHT`).
+  joints (REFERENCE §10): they are **fitted to surface points**, not to the hip joints — the
+  vertices of :func:`lateral_hip_vertices` (:func:`format_problem`,
+  :func:`jsmplx._objective.with_surface_targets`; weight :data:`SURFACE_HIP_WEIGHT`), which
+  also enter the camera initialisation through the torso edge lengths. Their midpoint,
+  unlike OpenPose's MidHip, does not stand for the SMPL-X pelvis (weight
+  :data:`MIDHIP_WEIGHT`). Where exactly an annotator puts a hip on the surface is not
+  published as a vertex: the vertex rule is this package's modelling choice.
 * **COCO-WholeBody-133** (Jin et al., ECCV 2020; MMPose
   ``configs/_base_/datasets/coco_wholebody.py``; written by RTMPose / DWPose / ViTPose
   whole-body models): 0–16 COCO-17; 17–22 left big toe, left small toe, left heel, right big
@@ -55,6 +62,9 @@ __all__ = [
     "sanitize",
     "lateral_hip_vertices",
     "detector_points",
+    "SURFACE_HIP_WEIGHT",
+    "surface_targets",
+    "format_problem",
 ]
 
 MIDHIP_WEIGHT = 0.0
@@ -65,6 +75,11 @@ midpoint lies below the pelvis joint), and fitting it pulled the pelvis down. Me
 ``benchmarks/formats.py`` (RESULTS.md, 48 frames): body PA-MPJPE with weight 1 / weight 0 was
 138.9 / 123.8 mm for coco17, 107.0 / 98.7 mm for coco_wholebody133 and 138.0 / 120.7 mm for
 openpose18. The point is still written (it is drawn on overlays) but carries no weight."""
+
+SURFACE_HIP_WEIGHT = 1.0
+"""Data weight of a surface hip (COCO-17, COCO-WholeBody, OpenPose COCO-18) fitted to its
+surface vertex, as a multiple of a body keypoint's weight (1 in SMPLify-X). Chosen by
+measurement in ``benchmarks/formats.py`` (RESULTS.md, "Keypoint formats: surface hips")."""
 
 OPENPOSE137_SLOTS = {"body": slice(0, 25), "left_hand": slice(25, 46),
                      "right_hand": slice(46, 67), "face": slice(67, 137)}  # fmt: skip
@@ -107,8 +122,9 @@ class KeypointFormat:
     multiplies its confidence, ``derived`` lists ``(slot, i, j, weight)``: row ``slot`` is the
     midpoint of keypoints ``i`` and ``j`` (confidence the smaller of the two, times ``weight``)
     when that row is not filled otherwise. ``surface_hips`` are the keypoints (left, right)
-    annotated on the surface of the hips rather than at the joint (used by
-    :func:`detector_points` to place them as that detector would).
+    annotated on the surface of the hips rather than at the joint: fitted to the vertices of
+    :func:`lateral_hip_vertices` (:func:`format_problem`) and placed there by
+    :func:`detector_points`.
     """
 
     name: str
@@ -127,7 +143,7 @@ class KeypointFormat:
 
 def _coco_body() -> tuple[list[int], list[float]]:
     slots = [_BODY25[n] for n in _COCO17]
-    return slots, [1.0] * len(slots)
+    return slots, [SURFACE_HIP_WEIGHT if "hip" in n else 1.0 for n in _COCO17]
 
 
 def _openpose25() -> KeypointFormat:
@@ -141,9 +157,10 @@ def _openpose25() -> KeypointFormat:
 def _openpose18() -> KeypointFormat:
     slots = [_BODY25[n] for n in _OPENPOSE18]
     rh, lh = _OPENPOSE18.index("right_hip"), _OPENPOSE18.index("left_hip")
+    weights = [SURFACE_HIP_WEIGHT if "hip" in n else 1.0 for n in _OPENPOSE18]
     return KeypointFormat(
-        "openpose18", _OPENPOSE18, tuple(slots), (1.0,) * 18,
-        derived=((_BODY25["mid_hip"], rh, lh, MIDHIP_WEIGHT),),
+        "openpose18", _OPENPOSE18, tuple(slots), tuple(weights),
+        derived=((_BODY25["mid_hip"], rh, lh, MIDHIP_WEIGHT),), surface_hips=(lh, rh),
         description="OpenPose COCO-18 body (the older OpenPose COCO model): no MidHip, no feet",
     )  # fmt: skip
 
@@ -171,7 +188,7 @@ def _coco_wholebody133() -> KeypointFormat:
         for k, n in enumerate(_HAND):
             names.append(f"{side}_hand_{n}")
             slots.append(start + k)
-    weights = [1.0] * len(slots)
+    weights += [1.0] * (len(slots) - len(weights))
     return KeypointFormat(
         "coco_wholebody133", tuple(names), tuple(slots), tuple(weights),
         derived=((_BODY25["neck"], 5, 6, 1.0), (_BODY25["mid_hip"], 11, 12, MIDHIP_WEIGHT)),
@@ -282,9 +299,58 @@ def lateral_hip_vertices(
         p0 = hip + drop * down
         d = v - p0
         ok = (np.abs(d @ down) < 0.015) & (np.abs(d @ fwd) < 0.05) & (sign * (d @ lat) < 0.14)
+        ok &= sign * (d @ lat) > 0
+        if not ok.any():
+            raise ValueError(
+                "no vertex of this body model lies where a COCO hip is annotated (within 1.5 cm "
+                f"of {drop} m below the hip joint, 5 cm of its frontal plane, outside it): "
+                "a mesh this coarse cannot carry surface hips"
+            )
         score = np.where(ok, sign * (d @ lat), -np.inf)
         ids.append(int(np.argmax(score)))
     return ids[0], ids[1]
+
+
+def surface_targets(
+    fmt: str | KeypointFormat, model: object
+) -> tuple[tuple[int, ...], np.ndarray, np.ndarray, tuple[float, ...]]:
+    """The SMPLify-X target rows of ``fmt`` that are fitted to surface points of ``model``
+    (a :class:`jsmplx.SMPLXModel`) rather than joints: ``(rows, vertex_ids (S, 3), bary (S, 3),
+    weights)`` for :func:`jsmplx._objective.with_surface_targets`. Today the surface hips
+    (left, right): each the single vertex of :func:`lateral_hip_vertices` of the model's rest
+    pose, weight 1 (the format's weight, :data:`SURFACE_HIP_WEIGHT`, is in the confidence).
+    Empty for a format without surface points."""
+    f = get_format(fmt)
+    if f.surface_hips is None:
+        return (), np.zeros((0, 3), np.int64), np.zeros((0, 3)), ()
+    v = np.asarray(model.v_template, np.float64)
+    joints = np.asarray(model.j_regressor, np.float64) @ v
+    ids = lateral_hip_vertices(v, joints)
+    rows = tuple(int(f.slots[k]) for k in f.surface_hips)  # body slots are target rows
+    vid = np.repeat(np.asarray(ids, np.int64)[:, None], 3, axis=1)
+    bary = np.tile([1.0, 0.0, 0.0], (len(rows), 1))
+    return rows, vid, bary, (1.0,) * len(rows)
+
+
+def format_problem(problem: object, fmt: str | KeypointFormat) -> object:
+    """The :class:`jsmplx.FitProblem` for detections of ``fmt``: ``problem`` with the format's
+    surface keypoints (:func:`surface_targets`) fitted to their surface points by the data
+    term (the SMPLify-X GMoF reprojection term, REFERENCE §6, projecting the posed surface
+    point instead of a joint). ``problem`` itself for formats without surface points (the
+    OpenPose BODY_25 path, and a body mesh too coarse for :func:`lateral_hip_vertices`, with
+    a warning)."""
+    import warnings
+
+    from ._objective import with_surface_targets
+
+    try:
+        rows, vid, bary, w = surface_targets(fmt, problem.model)
+    except ValueError as err:  # a coarse test mesh: the hips stay unfitted, as in SMPLify-X
+        warnings.warn(f"{get_format(fmt).name}: surface hips not fitted: {err}", stacklevel=2)
+        return problem
+    if not rows:
+        return problem
+    return with_surface_targets(problem, rows, vid, bary, w)
 
 
 def detector_points(

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import pathlib
 
+import equinox as eqx
 import numpy as np
 import pytest
 
@@ -185,3 +186,176 @@ def test_generic_person_errors_are_one_line() -> None:
     assert all(m.startswith("k.json: people[") and "\n" not in m for m in msgs)
     with pytest.raises(KeypointError, match="top level is a list, but not of keypoint instances"):
         parse_keypoints([1, 2], "k.json")
+
+
+# --------------------------------------------------------------------------- surface targets
+
+
+@pytest.fixture(scope="module")
+def body() -> dict:
+    """The procedural body (official size, float64), a posed person in front of the camera and
+    the COCO-17 detections of it that the synthetic detector makes (hips on the surface)."""
+    import jax.numpy as jnp
+
+    import jsmplx
+    from jsmplx import synthetic
+
+    model = jsmplx.load_model(synthetic.model_path(), dtype=jnp.float64)
+    rng = np.random.default_rng(7)
+    hands = model.hand_dim
+    v = jsmplx.FitVariables(
+        transl=jnp.asarray([0.05, 0.2, 4.0]), global_orient=jnp.asarray([3.0, 0.2, 0.1]),
+        body=jnp.asarray(rng.normal(scale=0.2, size=63)),
+        betas=jnp.asarray(rng.normal(scale=0.5, size=model.num_betas)),
+        expression=jnp.zeros(model.num_expression_coeffs), jaw_pose=jnp.zeros(3),
+        leye_pose=jnp.zeros(3), reye_pose=jnp.zeros(3), left_hand_pose=jnp.zeros(hands),
+        right_hand_pose=jnp.zeros(hands),
+    )  # fmt: skip
+    base = jsmplx.make_problem(model, jsmplx.BodyPrior(kind="l2"))
+    params, _ = jsmplx._objective.body_params(base, v)
+    out = jsmplx.forward(model, params)
+    joints, verts = np.asarray(out.joints), np.asarray(out.vertices)
+    rest = np.asarray(model.v_template)
+    hip_ids = keypoints.lateral_hip_vertices(rest, np.asarray(model.j_regressor) @ rest)
+    f, size = 1500.0, np.array([640.0, 640.0])
+    full = np.zeros((144, 3))  # detector_points reads the 144-joint layout (contour unused)
+    full[: joints.shape[0]] = joints
+    p3 = keypoints.detector_points("coco17", full, verts, hip_ids)
+    uv = f * p3[:, :2] / p3[:, 2:] + size / 2
+    det = np.concatenate([uv, np.ones((17, 1))], 1)
+    return dict(model=model, v=v, base=base, params=params, joints=joints, verts=verts,
+                hip_ids=hip_ids, f=f, size=size, det=det)  # fmt: skip
+
+
+def _frame(b: dict, targets: np.ndarray):
+    import jax.numpy as jnp
+
+    import jsmplx
+
+    return jsmplx.FrameData(
+        keypoints=jnp.asarray(targets[:, :2]), confidence=jnp.asarray(targets[:, 2]),
+        focal_length=jnp.asarray(b["f"]), center=jnp.asarray(b["size"] / 2),
+        image_height=jnp.asarray(b["size"][1]), init_depth=jnp.asarray(4.0),
+    )  # fmt: skip
+
+
+def test_surface_points_are_the_posed_vertices_of_the_full_forward_pass(body: dict) -> None:
+    import jax
+
+    from jsmplx._objective import mesh_points, model_points, with_surface_targets
+
+    b = body
+    # a vertex, a barycentric point and a vertex pair's midpoint
+    ids = np.array([[b["hip_ids"][0]] * 3, [100, 2000, 5000], [9000, 300, 300]])
+    bary = np.array([[1.0, 0.0, 0.0], [0.2, 0.3, 0.5], [0.5, 0.5, 0.0]])
+    prob = with_surface_targets(b["base"], (9, 12, 8), ids, bary, (1.0, 0.5, 2.0))
+    n = b["model"].num_output_joints
+    pts = np.asarray(jax.jit(model_points)(prob, b["params"]))
+    oracle = np.einsum("scd,sc->sd", b["verts"][ids], bary)  # full forward pass, numpy
+    np.testing.assert_allclose(pts[:n], b["joints"], atol=1e-10)
+    np.testing.assert_allclose(pts[n:], oracle, atol=1e-10)
+    np.testing.assert_allclose(mesh_points(prob, b["joints"], b["verts"]), pts, atol=1e-10)
+    jm, w = np.asarray(prob.joint_map), np.asarray(prob.base_weights)
+    np.testing.assert_array_equal(jm[[9, 12, 8]], [n, n + 1, n + 2])
+    np.testing.assert_array_equal(w[[9, 12, 8]], [1.0, 0.5, 2.0])
+    base_jm = np.asarray(b["base"].joint_map)
+    assert (jm[:8] == base_jm[:8]).all() and (jm[13:] == base_jm[13:]).all()
+    assert prob.surface.vertices.v_template.shape[0] == 6  # only the distinct vertices posed
+    with pytest.raises(ValueError, match="sum to 1"):
+        with_surface_targets(b["base"], (9,), [[1, 2, 3]], [[0.5, 0.2, 0.2]])
+
+
+def test_surface_data_term_against_numpy_and_finite_differences(body: dict) -> None:
+    import jax
+    import jax.numpy as jnp
+
+    import jsmplx
+    from jsmplx._objective import data_term, model_points, objective
+
+    b = body
+    prob = keypoints.format_problem(b["base"], "coco17")
+    rng = np.random.default_rng(2)
+    t = keypoints.to_targets(b["det"], "coco17")
+    t[:, :2] += rng.normal(scale=30.0, size=t[:, :2].shape)  # residuals around rho = 100 px
+    data = _frame(b, t)
+    w = jsmplx._objective.stage(jsmplx.default_schedule(jnp.float64), 4)
+    # numpy oracle of the GMoF term on the full forward pass (REFERENCE §6)
+    ids = np.asarray(prob.surface.vertex_ids)[np.asarray(prob.surface.corners)][:, 0]
+    pts = np.concatenate([b["joints"], b["verts"][ids]])[np.asarray(prob.joint_map)]
+    proj = b["f"] * pts[:, :2] / pts[:, 2:] + b["size"] / 2
+    r2 = (t[:, :2] - proj) ** 2
+    jw = np.asarray(prob.base_weights) * np.where(np.asarray(prob.is_hand), 2.0,
+                                                  np.where(np.asarray(prob.is_face), 2.0, 1.0))
+    expect = (1000.0 / 640.0) ** 2 * np.sum((jw * t[:, 2])[:, None] ** 2 * 1e4 * r2 / (r2 + 1e4))
+    got = float(data_term(prob, model_points(prob, b["params"]), data, w))
+    assert got == pytest.approx(expect, rel=1e-10)
+    # the hips now carry weight: the term differs from the base problem's by their share
+    hips = (1000.0 / 640.0) ** 2 * np.sum(1e4 * r2[[9, 12]] / (r2[[9, 12]] + 1e4))
+    base_term = float(data_term(b["base"], model_points(b["base"], b["params"]), data, w))
+    assert got - base_term == pytest.approx(hips, rel=1e-9)
+    with pytest.raises(ValueError, match="model_points"):  # joints without the surface points
+        data_term(prob, model_points(b["base"], b["params"]), data, w)
+
+    def f(transl):
+        v = eqx.tree_at(lambda q: q.transl, b["v"], transl)
+        return objective(v, data, w, prob)[1]["data"]
+
+    g = np.asarray(jax.jit(jax.grad(f))(b["v"].transl))
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-6
+        fd = (f(b["v"].transl + e) - f(b["v"].transl - e)) / 2e-6
+        assert g[k] == pytest.approx(float(fd), rel=1e-9)  # measured <= 6.5e-10 (x64)
+
+
+def test_surface_hips_known_optimum_and_float32(body: dict) -> None:
+    # Exact COCO-17 detections of a body whose hips sit on the lateral hip vertices: at the
+    # true variables the data term is zero only where the hips are fitted to those vertices
+    # (fitting them to the SMPL-X hip joints leaves a residual); from a shifted and turned
+    # camera, the data term alone brings the body back onto its detections.
+    import jax
+    import jax.numpy as jnp
+
+    import jsmplx
+    from jsmplx._objective import camera_objective, model_points, objective
+    from jsmplx._solver import minimize
+
+    b = body
+    prob = keypoints.format_problem(b["base"], "coco17")
+    assert keypoints.format_problem(b["base"], "openpose25") is b["base"]
+    data = _frame(b, keypoints.to_targets(b["det"], "coco17"))
+    w = jsmplx._objective.stage(jsmplx.default_schedule(jnp.float64), 2)
+    w0 = eqx.tree_at(lambda q: q.data, jax.tree_util.tree_map(jnp.zeros_like, w),
+                     jnp.asarray(1.0))  # the data term alone  # fmt: skip
+    assert float(objective(b["v"], data, w0, prob)[1]["data"]) < 1e-18
+    joints_prob = jsmplx.make_problem(b["model"], jsmplx.BodyPrior(kind="l2"), ignore_targets=(1,))
+    assert float(objective(b["v"], data, w0, joints_prob)[1]["data"]) > 1.0
+    # the camera stage's rigid shortcut holds for surface points too
+    zero = eqx.tree_at(lambda q: (q.transl, q.global_orient), b["v"],
+                       (jnp.zeros(3), jnp.zeros(3)))  # fmt: skip
+    rest = model_points(prob, jsmplx._objective.body_params(prob, zero)[0])
+    a = camera_objective(b["v"], data, w, prob)[0]
+    c = camera_objective(b["v"], data, w, prob, rest)[0]
+    assert float(a) == pytest.approx(float(c), rel=1e-9, abs=1e-9)
+    def place(y):
+        return eqx.tree_at(lambda q: (q.transl, q.global_orient), b["v"], y)
+
+    fn = lambda y, args: objective(place(y), data, w0, prob)[0]  # noqa: E731
+    start = (b["v"].transl + jnp.asarray([0.03, -0.02, 0.1]),
+             b["v"].global_orient + jnp.asarray([0.05, -0.1, 0.05]))  # fmt: skip
+    y, _ = jax.jit(lambda s: minimize(fn, s, max_steps=100, rtol=0.0, window=1))(start)
+    pts = np.asarray(model_points(prob, jsmplx._objective.body_params(prob, place(y))[0]))
+    hips = pts[np.asarray(prob.joint_map)[[9, 12]]]
+    uv = b["f"] * hips[:, :2] / hips[:, 2:] + b["size"] / 2
+    # round-off level: measured 1e-9 px and 5e-11 m (x64)
+    np.testing.assert_allclose(uv, b["det"][[12, 11], :2], atol=1e-8)  # rows RHip, LHip
+    np.testing.assert_allclose(np.asarray(y[0]), np.asarray(b["v"].transl), atol=1e-9)
+    # float32 (explicit dtypes in this x64 process): same points, no promotion to float64
+    m32 = jsmplx.load_model(jsmplx.synthetic.model_path(), dtype=jnp.float32)
+    p32 = keypoints.format_problem(jsmplx.make_problem(m32, jsmplx.BodyPrior(kind="l2")),
+                                   "coco17")  # fmt: skip
+    v32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), b["v"])
+    q32 = jax.jit(model_points)(p32, jsmplx._objective.body_params(p32, v32)[0])
+    assert q32.dtype == jnp.float32
+    # measured 3.8e-7 m from the float64 points
+    np.testing.assert_allclose(np.asarray(q32), model_points(prob, b["params"]), atol=6e-7)
