@@ -14,14 +14,17 @@ Reported: body PA-MPJPE (the 22 body joints, similarity-aligned, mm), mean and m
 frames, the ratio of the mean to the OpenPose path's and the median per-frame difference.
 Ablations: the surface hips not fitted (the problem of the OpenPose path, where hips have no
 weight), and a detector that puts the hips elsewhere on the surface than the fitter assumes
-(``lateral_hip_vertices`` 2 cm and 7 cm below the hip joint instead of 4 cm).
+(``lateral_hip_vertices`` 2 cm and 7 cm below the hip joint instead of 4 cm), and other
+weights of the surface hips (``--hip-weights``, on coco17).
 
     python -m benchmarks.formats [--quick] [--frames N] [--iters N] [--no-write] [--no-ablation]
+        [--hip-weights W1,W2,...]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax.numpy as jnp
@@ -62,7 +65,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--iters", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-write", action="store_true", help="do not append to RESULTS.md")
-    ap.add_argument("--no-ablation", action="store_true", help="skip the mid-hip ablation rows")
+    ap.add_argument("--no-ablation", action="store_true", help="skip the ablation rows")
+    ap.add_argument("--hip-weights", type=lambda a: [float(x) for x in a.split(",")], default=[],
+                    help="comma-separated surface-hip weights to try on coco17 (ablation rows)")
     args = ap.parse_args(argv)
     n = args.frames or (4 if args.quick else 12)
     iters = args.iters or (10 if args.quick else 30)
@@ -77,10 +82,10 @@ def main(argv: list[str] | None = None) -> dict:
     opts = fit_options(iters, use_collision=False)
     problem = jsmplx.make_problem(model, prior)
 
-    def run(targets: np.ndarray, prob: jsmplx.FitProblem) -> np.ndarray:
+    def run(targets: np.ndarray, prob: jsmplx.FitProblem, fmt: str | None = None) -> np.ndarray:
         res = jsmplx.fit(model, targets, es.image_sizes, prior=prior,
                          focal_lengths=es.focal_lengths, options=opts, batch_size=n,
-                         problem=prob)  # fmt: skip
+                         problem=prob, keypoint_format=fmt)  # fmt: skip
         return body_error_mm(res, es)
 
     rows: list[tuple[str, str, np.ndarray]] = []
@@ -91,23 +96,28 @@ def main(argv: list[str] | None = None) -> dict:
     for name in FORMATS:
         fmt = keypoints.get_format(name)
         det = detections(es, fmt, hip_ids)
-        fitted = keypoints.format_problem(problem, fmt)
-        rows.append((name, fmt.description, run(keypoints.to_targets(det, fmt), fitted)))
+        rows.append((name, fmt.description, run(keypoints.to_targets(det, fmt), problem, name)))
         print(f"{name}: {rows[-1][2].mean():.1f} mm", flush=True)
+    coco = keypoints.get_format("coco17")
     ablations = [] if args.no_ablation else [
-        (name, "surface hips not fitted", hip_ids, problem)
+        (keypoints.get_format(name), "surface hips not fitted", hip_ids, problem)
         for name in ("openpose18", "coco17", "coco_wholebody133")
     ] + [
-        ("coco17", f"detector hips {d * 100:g} cm below the hip joint (fitter: 4 cm)",
+        (coco, f"detector hips {d * 100:g} cm below the hip joint (fitter: 4 cm)",
          keypoints.lateral_hip_vertices(v_rest, j_rest, drop=d), None)
         for d in (0.02, 0.07)
+    ] + [
+        (dataclasses.replace(coco, weights=tuple(
+            w if "hip" in nm else x for nm, x in zip(coco.names, coco.weights, strict=True))),
+         f"surface hip weight {w:g} (registry: {keypoints.SURFACE_HIP_WEIGHT:g})", hip_ids, None)
+        for w in args.hip_weights
     ]  # fmt: skip
-    for name, what, det_ids, prob in ablations:
-        fmt = keypoints.get_format(name)
+    for fmt, what, det_ids, prob in ablations:
         det = detections(es, fmt, det_ids)
-        prob = keypoints.format_problem(problem, fmt) if prob is None else prob
-        rows.append((f"{name}, ablation", what, run(keypoints.to_targets(det, fmt), prob)))
-        print(f"{name} ({what}): {rows[-1][2].mean():.1f} mm", flush=True)
+        targets = keypoints.to_targets(det, fmt)
+        err = run(targets, problem, fmt.name) if prob is None else run(targets, prob)
+        rows.append((f"{fmt.name}, ablation", what, err))
+        print(f"{fmt.name} ({what}): {rows[-1][2].mean():.1f} mm", flush=True)
 
     base = rows[0][2].mean()
     lines = ["| format | keypoints used | body PA-MPJPE mean (mm) | median (mm) | mean / OpenPose "

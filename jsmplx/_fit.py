@@ -734,6 +734,7 @@ def fit(
     collision: SelfCollision | None = None,
     batch_size: int | None = None,
     problem: FitProblem | None = None,
+    keypoint_format: str | None = None,
 ) -> dict[str, Any]:
     """Fit SMPL-X to the keypoints of ``P`` persons (numpy in, numpy out; no files).
 
@@ -751,6 +752,9 @@ def fit(
     ``loss``, ``hypothesis`` (the winner's index), ``hypothesis_losses`` (final loss per
     hypothesis, inf where pruned), ``hypothesis_prune_losses`` (loss of every hypothesis where
     the search pruned), ``flipped`` (the winner faces away from the camera) and ``valid``.
+    ``keypoint_format``: the :mod:`jsmplx.keypoints` format the targets were converted from
+    (:func:`jsmplx.keypoints.to_targets`); its surface keypoints (COCO hips) are then fitted to
+    their surface points (:func:`jsmplx.keypoints.format_problem`). ``None``: OpenPose BODY_25.
     """
     del batch_size
     targets = np.asarray(targets, np.float64)
@@ -759,6 +763,10 @@ def fit(
         if collision is None and options.use_collision:
             collision = self_collision(model)
         problem = make_problem(model, prior, collision=collision if options.use_collision else None)
+    if keypoint_format is not None:
+        from .keypoints import format_problem
+
+        problem = format_problem(problem, keypoint_format)
     if schedule is None:
         schedule = default_schedule(model.v_template.dtype)
     options = options.for_schedule(schedule)

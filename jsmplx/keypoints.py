@@ -3,7 +3,9 @@
 Every format is converted to the **OpenPose-137 layout** (BODY_25, left hand 21, right hand 21,
 face 70), from which :func:`jsmplx.openpose.keypoints_to_targets` takes the 118 / 135
 SMPLify-X targets; each of those target rows stands for one SMPL-X point (a skeleton joint, a
-surface vertex or a surface landmark, :func:`jsmplx.openpose.model_joint_map`). A format is a
+surface vertex or a surface landmark, :func:`jsmplx.openpose.model_joint_map`; a format's
+surface keypoints, e.g. COCO hips, are fitted to surface points instead:
+:func:`format_problem`, which the command line applies per person). A format is a
 table: for each of its keypoints the OpenPose-137 slot it fills (or none) and a weight that
 multiplies its confidence (the data term weighs a point by ``(w·c)²``, REFERENCE §6, so a
 weight folded into the confidence is exactly a per-joint weight); plus points derived as the
@@ -364,7 +366,8 @@ def detector_points(
     ``joints`` ``(…, 144, 3)`` are the SMPL-X output joints with the face contour (REFERENCE
     §2); a keypoint that fills an OpenPose-137 row is placed at the SMPL-X point that row is
     fitted to (the inverse of the fitting map, so OpenPose synthetic frames are reproduced
-    exactly). Surface hips (COCO) are placed at ``vertices[..., hip_vertices, :]`` (see
+    exactly). Surface hips (COCO, OpenPose COCO-18) are placed at
+    ``vertices[..., hip_vertices, :]``, the points :func:`format_problem` fits them to (see
     :func:`lateral_hip_vertices`); without ``vertices`` at the SMPL-X hip joints. Points with
     no SMPL-X counterpart (OpenPose's pupils) are NaN.
     """

@@ -308,7 +308,7 @@ def test_surface_data_term_against_numpy_and_finite_differences(body: dict) -> N
         assert g[k] == pytest.approx(float(fd), rel=1e-9)  # measured <= 6.5e-10 (x64)
 
 
-def test_surface_hips_known_optimum_and_float32(body: dict) -> None:
+def test_surface_hips_known_optimum(body: dict) -> None:
     # Exact COCO-17 detections of a body whose hips sit on the lateral hip vertices: at the
     # true variables the data term is zero only where the hips are fitted to those vertices
     # (fitting them to the SMPL-X hip joints leaves a residual); from a shifted and turned
@@ -350,12 +350,47 @@ def test_surface_hips_known_optimum_and_float32(body: dict) -> None:
     # round-off level: measured 1e-9 px and 5e-11 m (x64)
     np.testing.assert_allclose(uv, b["det"][[12, 11], :2], atol=1e-8)  # rows RHip, LHip
     np.testing.assert_allclose(np.asarray(y[0]), np.asarray(b["v"].transl), atol=1e-9)
-    # float32 (explicit dtypes in this x64 process): same points, no promotion to float64
-    m32 = jsmplx.load_model(jsmplx.synthetic.model_path(), dtype=jnp.float32)
-    p32 = keypoints.format_problem(jsmplx.make_problem(m32, jsmplx.BodyPrior(kind="l2")),
-                                   "coco17")  # fmt: skip
-    v32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), b["v"])
-    q32 = jax.jit(model_points)(p32, jsmplx._objective.body_params(p32, v32)[0])
-    assert q32.dtype == jnp.float32
-    # measured 3.8e-7 m from the float64 points
-    np.testing.assert_allclose(np.asarray(q32), model_points(prob, b["params"]), atol=6e-7)
+
+
+def test_cli_fit_with_keypoint_format_coco17_fits_the_surface_hips(tmp_path: pathlib.Path) -> None:
+    # As users run it (a subprocess: float32 without x64), at small settings: a COCO-17 file
+    # of a synthetic person, `jsmplx fit --keypoint-format coco17`. The fitted 2D points of the
+    # hip rows are the projections of the fitted mesh's lateral hip vertices (oracle: the
+    # written mesh and camera), not of its hip joints.
+    import os
+    import subprocess
+    import sys
+
+    import jax.numpy as jnp
+
+    import jsmplx
+    from jsmplx import synthetic
+
+    es = jsmplx.make_eval_set(1, seed=3)
+    model = jsmplx.load_model(synthetic.model_path(), dtype=jnp.float32)
+    rest = np.asarray(model.v_template)
+    ids = keypoints.lateral_hip_vertices(rest, np.asarray(model.j_regressor) @ rest)
+    p3 = keypoints.detector_points("coco17", es.joints, es.vertices, ids)[0]
+    f = float(es.focal_lengths[0])
+    uv = f * p3[:, :2] / p3[:, 2:] + es.image_sizes[0] / 2
+    _write(tmp_path / "data" / "keypoints" / "a_keypoints.json",
+           {"people": [{"keypoints": np.concatenate([uv, np.ones((17, 1))], 1).tolist()}]})
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    w, h = (str(int(x)) for x in es.image_sizes[0])
+    cmd = [sys.executable, "-m", "jsmplx", "fit", "--data-folder", str(tmp_path / "data"),
+           "--output-folder", str(tmp_path / "out"), "--keypoint-format", "coco17",
+           "--image-size", w, h, "--focal-length", str(f), "--maxiters", "3", "--hypotheses",
+           "1", "--no-collision", "--no-render", "--no-progress", "-q"]  # fmt: skip
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    with np.load(tmp_path / "out" / "results" / "a" / "000.npz") as z:
+        assert str(z["keypoint_format"]) == "coco17"
+        t, c = z["camera_translation"].reshape(3), z["camera_center"]
+        verts, joints = z["vertices"].reshape(-1, 3) + t, z["joints_3d"].reshape(-1, 3) + t
+        fitted = z["joints_2d"]
+    for row, vid, joint in ((12, ids[0], 1), (9, ids[1], 2)):  # LHip, RHip
+        on_surface = f * verts[vid, :2] / verts[vid, 2] + c
+        at_joint = f * joints[joint, :2] / joints[joint, 2] + c
+        np.testing.assert_allclose(fitted[row], on_surface, atol=1e-3)
+        assert np.abs(on_surface - at_joint).max() > 5.0  # measured 17-19 px apart
