@@ -394,3 +394,71 @@ def test_cli_fit_with_keypoint_format_coco17_fits_the_surface_hips(tmp_path: pat
         at_joint = f * joints[joint, :2] / joints[joint, 2] + c
         np.testing.assert_allclose(fitted[row], on_surface, atol=1e-3)
         assert np.abs(on_surface - at_joint).max() > 5.0  # measured 17-19 px apart
+
+
+def test_engine_fits_each_keypoint_format_with_its_own_problem(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # A batch mixing OpenPose and COCO-17 persons: the real engine calls fit() once per format,
+    # with the format's problem (surface hips for coco17 only), and puts the results back in
+    # slot order. fit() is replaced by a recorder (the fit itself is tested above and in
+    # test_fit.py); its outputs encode the slot they came from.
+    from jsmplx import _engine
+    from jsmplx._config import FitConfig
+    from jsmplx._data import Batch, PersonRow
+    from jsmplx._openpose_io import PersonKeypoints
+    from jsmplx._pipeline import EngineOptions
+
+    eng = _engine.make_engine(EngineOptions(FitConfig(interpenetration=False), "neutral", None,
+                                            None, 118, 3))  # fmt: skip
+    calls = []
+    nv, nj = eng.model.num_vertices, eng.model.num_output_joints
+
+    def fake_fit(model, targets, sizes, *, problem, **kw):
+        calls.append(problem)
+        p = targets.shape[0]
+        tag = targets[:, 0, 0].astype(np.float64)  # slot id, written into the nose x below
+        out = {f"var_{k}": np.zeros((p, 3)) + tag[:, None] for k in (
+            "transl", "betas", "global_orient", "body", "left_hand_pose", "right_hand_pose",
+            "jaw_pose", "leye_pose", "reye_pose", "expression")}  # fmt: skip
+        out["var_transl"] = np.tile([0.0, 0.0, 5.0], (p, 1)) + tag[:, None] * [1.0, 0.0, 0.0]
+        rng = np.random.default_rng(0)
+        out.update(
+            body_pose=np.zeros((p, 63)), full_pose=np.zeros((p, 165)),
+            joints=rng.normal(size=(p, nj, 3)) * 0.3 + out["var_transl"][:, None],
+            vertices=rng.normal(size=(p, nv, 3)) * 0.3 + out["var_transl"][:, None],
+            loss=tag, stage_losses=np.zeros((p, 5)), valid=np.ones(p, bool),
+            flipped=np.zeros(p, bool), stage_steps=np.zeros((p, 6), int),
+            stage_capped=np.zeros((p, 6), bool), hypothesis=np.zeros(p, int),
+            hypothesis_names=[f"h{int(t)}" for t in tag], hypothesis_losses=np.zeros((p, 8)),
+            hypothesis_prune_losses=np.zeros((p, 8)),
+        )  # fmt: skip
+        return out
+
+    monkeypatch.setattr(_engine, "fit", fake_fit)
+    fmts = ("openpose25", "coco17", "openpose25")
+    kp = np.zeros((3, 118, 3), np.float32)
+    kp[:, 0] = [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [2.0, 0.0, 1.0]]
+    z = np.zeros((1, 3), np.float32)
+    rows = tuple(
+        PersonRow(f"f{i}", 0, kp[i], (64, 48), "neutral", pathlib.Path("k.json"), None,
+                  PersonKeypoints(0, z, z, z, z, keypoint_format=fm))
+        for i, fm in enumerate(fmts)
+    )  # fmt: skip
+    batch = Batch("neutral", kp, np.tile([64, 48], (3, 1)), np.ones(3, bool), rows)
+    res = eng.fit_batch(batch)
+    assert [c.surface is not None for c in calls] == [False, True]  # one call per format
+    assert [r.extras["hypothesis_name"] for r in res] == ["h0", "h1", "h2"]  # slot order
+    assert [float(r.camera_translation[0]) for r in res] == [0.0, 1.0, 2.0]
+    ids = eng.problem_for("coco17").surface.vertex_ids
+    hips = keypoints.surface_targets("coco17", eng.model)[1][:, 0]
+    assert set(np.asarray(ids).tolist()) == set(hips.tolist())
+    f, c = eng.options.config.focal_length, np.array([32.0, 24.0])
+    for i, r in enumerate(res):
+        cam = r.vertices + r.camera_translation
+        on_surface = f * cam[hips, :2] / cam[hips, 2:] + c
+        joints = r.joints_3d + r.camera_translation
+        at_joints = f * joints[[1, 2], :2] / joints[[1, 2], 2:] + c
+        # rows 12 (LHip) and 9 (RHip): surface points for coco17, hip joints for OpenPose
+        np.testing.assert_allclose(r.joints_2d[[12, 9]], on_surface if i == 1 else at_joints,
+                                   rtol=1e-6)  # fmt: skip
