@@ -80,8 +80,11 @@ openpose18. The point is still written (it is drawn on overlays) but carries no 
 
 SURFACE_HIP_WEIGHT = 1.0
 """Data weight of a surface hip (COCO-17, COCO-WholeBody, OpenPose COCO-18) fitted to its
-surface vertex, as a multiple of a body keypoint's weight (1 in SMPLify-X). Chosen by
-measurement in ``benchmarks/formats.py`` (RESULTS.md, "Keypoint formats: surface hips")."""
+surface vertex, as a multiple of a body keypoint's weight (1 in SMPLify-X). Measured in
+``benchmarks/formats.py`` (RESULTS.md, "Keypoint formats: surface hips", 48 frames): coco17
+body PA-MPJPE 71.9 / 76.0 / 69.6 / 70.3 mm at weights 0.5 / 1 / 2 / 4 (87.0 mm without the
+hips), differences within the spread of single-view fits, so the SMPLify-X body weight is
+kept."""
 
 OPENPOSE137_SLOTS = {"body": slice(0, 25), "left_hand": slice(25, 46),
                      "right_hand": slice(46, 67), "face": slice(67, 137)}  # fmt: skip
