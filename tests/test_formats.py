@@ -287,11 +287,12 @@ def test_surface_data_term_against_numpy_and_finite_differences(body: dict) -> N
     jw = np.asarray(prob.base_weights) * np.where(np.asarray(prob.is_hand), 2.0,
                                                   np.where(np.asarray(prob.is_face), 2.0, 1.0))
     expect = (1000.0 / 640.0) ** 2 * np.sum((jw * t[:, 2])[:, None] ** 2 * 1e4 * r2 / (r2 + 1e4))
-    got = float(data_term(prob, model_points(prob, b["params"]), data, w))
+    term = jax.jit(lambda pr, d: data_term(pr, model_points(pr, b["params"]), d, w))
+    got = float(term(prob, data))
     assert got == pytest.approx(expect, rel=1e-10)
     # the hips now carry weight: the term differs from the base problem's by their share
     hips = (1000.0 / 640.0) ** 2 * np.sum(1e4 * r2[[9, 12]] / (r2[[9, 12]] + 1e4))
-    base_term = float(data_term(b["base"], model_points(b["base"], b["params"]), data, w))
+    base_term = float(term(b["base"], data))
     assert got - base_term == pytest.approx(hips, rel=1e-9)
     with pytest.raises(ValueError, match="model_points"):  # joints without the surface points
         data_term(prob, model_points(b["base"], b["params"]), data, w)
@@ -301,10 +302,11 @@ def test_surface_data_term_against_numpy_and_finite_differences(body: dict) -> N
         return objective(v, data, w, prob)[1]["data"]
 
     g = np.asarray(jax.jit(jax.grad(f))(b["v"].transl))
+    fj = jax.jit(f)
     for k in range(3):
         e = np.zeros(3)
         e[k] = 1e-6
-        fd = (f(b["v"].transl + e) - f(b["v"].transl - e)) / 2e-6
+        fd = (fj(b["v"].transl + e) - fj(b["v"].transl - e)) / 2e-6
         assert g[k] == pytest.approx(float(fd), rel=1e-9)  # measured <= 6.5e-10 (x64)
 
 
@@ -327,15 +329,16 @@ def test_surface_hips_known_optimum(body: dict) -> None:
     w = jsmplx._objective.stage(jsmplx.default_schedule(jnp.float64), 2)
     w0 = eqx.tree_at(lambda q: q.data, jax.tree_util.tree_map(jnp.zeros_like, w),
                      jnp.asarray(1.0))  # the data term alone  # fmt: skip
-    assert float(objective(b["v"], data, w0, prob)[1]["data"]) < 1e-18
+    e_data = jax.jit(lambda pr: objective(b["v"], data, w0, pr)[1]["data"])
+    assert float(e_data(prob)) < 1e-18
     joints_prob = jsmplx.make_problem(b["model"], jsmplx.BodyPrior(kind="l2"), ignore_targets=(1,))
-    assert float(objective(b["v"], data, w0, joints_prob)[1]["data"]) > 1.0
+    assert float(e_data(joints_prob)) > 1.0
     # the camera stage's rigid shortcut holds for surface points too
     zero = eqx.tree_at(lambda q: (q.transl, q.global_orient), b["v"],
                        (jnp.zeros(3), jnp.zeros(3)))  # fmt: skip
-    rest = model_points(prob, jsmplx._objective.body_params(prob, zero)[0])
-    a = camera_objective(b["v"], data, w, prob)[0]
-    c = camera_objective(b["v"], data, w, prob, rest)[0]
+    rest = jax.jit(model_points)(prob, jsmplx._objective.body_params(prob, zero)[0])
+    cam = jax.jit(lambda r: camera_objective(b["v"], data, w, prob, r)[0])
+    a, c = cam(None), cam(rest)
     assert float(a) == pytest.approx(float(c), rel=1e-9, abs=1e-9)
     def place(y):
         return eqx.tree_at(lambda q: (q.transl, q.global_orient), b["v"], y)
