@@ -85,7 +85,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data-cache", default=None, help="npz to keep / reuse the rendered crops")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
+    ap.add_argument("--evaluate-seed", type=int, default=None, metavar="S",
+                    help="no training: score the classifier file --out on a fresh held-out set "
+                         "of --test-frames renders per gender from seed S, as it is and "
+                         "averaged with its mirror image")
     args = ap.parse_args()
+    if args.evaluate_seed is not None:
+        _evaluate_only(args)
+        return
 
     load0 = os.getloadavg()[0]
     out = pathlib.Path(args.out)
@@ -168,6 +175,35 @@ def main() -> None:
             "validation loss is kept.\n"
         )
         append_results("Gender classifier (demo)", body, command_line("train_demo_gender"))
+
+
+def _evaluate_only(args: argparse.Namespace) -> None:
+    """A second held-out check of a shipped classifier on renders from unseen seeds."""
+    load0 = os.getloadavg()[0]
+    params = gender.load(args.out)
+    t0 = time.perf_counter()
+    xt, yt, rej_t, _ = make_data(args.test_frames, args.evaluate_seed)
+    t_data = time.perf_counter() - t0
+    p = gender.classify_crops(params, xt)
+    pm = (p + gender.classify_crops(params, xt[:, :, ::-1])) / 2  # mirror average
+    table = ["| scoring | crops | accuracy | accepted at 0.9 | accuracy among accepted |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for name, probs in (("as shipped", p), ("mean with the mirrored crop", pm)):
+        rows = {"all": _scores(probs, yt)}
+        rows.update({g: _scores(probs, yt, k) for k, g in enumerate(gender.CLASSES)})
+        for k, r in rows.items():
+            table.append(f"| {name}: {k} | {r['n']} | {100 * r['accuracy']:.1f} % | "
+                         f"{100 * r['accepted']:.1f} % | {100 * r['accuracy_accepted']:.1f} % |")
+    body = (f"`{pathlib.Path(args.out).name}` on a fresh held-out set: {len(xt)} crops of "
+            f"{args.test_frames} renders per gender from seed {args.evaluate_seed} (not used in "
+            f"training or in the first held-out set; {rej_t} renders failed the §9.1 criteria). "
+            "No training. Rendering "
+            f"{t_data:.0f} s; load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} "
+            "at the end.\n\n" + "\n".join(table) + "\n")  # fmt: skip
+    print(body)
+    if not args.no_record:
+        append_results("Gender classifier (demo): second held-out set", body,
+                       command_line("train_demo_gender"))
 
 
 def _scores(probs: np.ndarray, labels: np.ndarray, cls: int | None = None) -> dict[str, float]:
