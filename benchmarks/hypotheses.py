@@ -142,6 +142,28 @@ def time_per_person(model: Any, prior: Any, es: Any, b: int, opts: Any) -> float
     return (time.perf_counter() - t0) / b
 
 
+def _time_only(tb: int, d: Any, record: bool) -> None:
+    """Seconds per person of the default ``fit`` with and without collision (the
+    ``time_per_person`` of the full run), with the load average."""
+
+    model, prior, es = procedural_model(), demo_prior(), eval_set(8)
+    load0 = os.getloadavg()
+    t_on = time_per_person(model, prior, es, tb, d)
+    t_off = time_per_person(model, prior, es, tb, jsmplx.FitOptions(use_collision=False))
+    load1 = os.getloadavg()
+    text = (f"Time per person of a compiled `jsmplx.fit` with the default options ({d.hypotheses}"
+            f" hypotheses, best {d.keep} kept after stage {d.prune_after}, {d.chunk} person(s) "
+            f"per compiled call) at B = {tb}, exact 2D of the evaluation set tiled: "
+            f"**{t_on:.3f} s with collision, {t_off:.3f} s without**. With one person per call "
+            "the batch size only sets the number of calls. Load average (1/5/15 min) before "
+            f"{load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f}, after {load1[0]:.1f} / "
+            f"{load1[1]:.1f} / {load1[2]:.1f}.")  # fmt: skip
+    print(text)
+    if record:
+        append_results("Hypotheses: time per person (time only)", text,
+                       command_line("hypotheses"))
+
+
 def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts: Any) -> str:
     """Every one of the first ``k`` hypotheses of every frame as its own row (``fit_rows``, no
     search, collision off); then, offline, the search of every (K, M, pruning stage): prune to
@@ -200,11 +222,17 @@ def main(argv: list[str] | None = None) -> None:
         "--cap", type=int, default=None, help="--rows: cap per stage (rtol: the first of --rtols)"
     )
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--time-only", action="store_true",
+                    help="only the time per person with the defaults, with and without "
+                         "collision, at --time-batch persons")
     args = ap.parse_args(argv)
     d = jsmplx.FitOptions()
     ks = [int(k) for k in args.ks.split(",") if k]
     rtols = [float(r) for r in args.rtols.split(",") if r]
     n, tb = args.frames, args.time_batch
+    if args.time_only:
+        _time_only(tb, d, not args.no_write)
+        return
     if args.quick:
         n, ks, rtols, tb = 4, [1, d.hypotheses], [], 8
     t_start = time.perf_counter()
