@@ -38,7 +38,7 @@ from PIL import Image
 from jsmplx import _write
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-SMALL = ["--maxiters", "3", "--no-collision", "--batch-size", "2", "--no-progress"]
+SMALL = ["--maxiters", "20", "--no-collision", "--batch-size", "2", "--no-progress"]
 PERSONS = [("demo_00000", 0), ("demo_00001", 0), ("demo_00001", 1)]  # batches: 2 + 1 (padded)
 HIT = "Persistent compilation cache hit for 'jit_fit_persons'"
 COMPILED = "Finished XLA compilation of jit(fit_persons)"  # logged for a cache hit too
@@ -126,10 +126,10 @@ def _interrupt_after_first_batch(
 ) -> dict[str, Any]:
     """Start a run, send SIGINT once the first batch's two persons have new markers and the
     second batch is being fitted, wait for the exit. The marker is written a few milliseconds
-    before the person's bookkeeping ends (milliseconds); the second batch's fit takes about
-    0.5 s on a quiet machine (about 3 s at load average 12: the run's fit_s less tracing and
-    cache loading; at 0.3 s the fit had sometimes ended on a quiet machine), so the signal
-    goes 0.1 s after the markers."""
+    before the person's bookkeeping ends (milliseconds); the signal goes 0.1 s after the
+    markers. With 3 iterations per stage the second batch's fit had ended by then on a quiet
+    machine once the forward pass got faster (the signal landed in the write), so these runs
+    use 20 (SMALL), which makes that fit several times longer than the 0.1 s."""
     log = out.parent / "interrupted.log"
     proc = _jsmplx(args, env, log)
     first = PERSONS[:2]
