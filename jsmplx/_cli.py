@@ -258,6 +258,8 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
         "--no-render", dest="render", action="store_false", help="skip overlays and side views"
     )
     g.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    g.add_argument("--log-batches", action="store_true",
+                   help="a message as each batch's fit starts (batch number, persons, gender)")
     g.add_argument("-q", "--quiet", action="store_true", help="no messages (summary.json only)")
     g.add_argument(
         "--no-compile-cache",
@@ -567,6 +569,7 @@ def _run_options(args: argparse.Namespace, run: dict[str, Any], data: str, out: 
         save_vertices=args.save_vertices,
         render=args.render,
         progress=args.progress,
+        log_batches=getattr(args, "log_batches", False),
         img_folder=pick("img_folder", "images"),
         keyp_folder=pick("keyp_folder", "keypoints"),
         keypoint_format=pick("keypoint_format", None),

@@ -247,6 +247,7 @@ class RunOptions:
     save_vertices: bool = True
     render: bool = True
     progress: bool = True
+    log_batches: bool = False  # a message as each batch's fit starts (not part of any digest)
     img_folder: str = "images"
     keyp_folder: str = "keypoints"
     keypoint_format: str | None = None
@@ -664,7 +665,7 @@ def run_fit(
                     refresh=False,
                 )
 
-        for batch in batches:
+        for number, batch in enumerate(batches, 1):
             g = batch.gender
             if g not in engines and g not in dead:
                 phase = "engine_init"
@@ -705,6 +706,8 @@ def run_fit(
                     person_done(row)
                 continue
             phase = "fit"
+            if options.log_batches:
+                log(f"batch {number}: fitting {batch.n_valid} {g} person(s)")
             t0 = time.perf_counter()
             try:
                 results = list(engines[g].fit_batch(batch))

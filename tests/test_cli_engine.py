@@ -124,23 +124,23 @@ def _cache_entries(env: dict[str, str]) -> set[str]:
 def _interrupt_after_first_batch(
     args: list[str], env: dict[str, str], out: pathlib.Path, old: dict[Any, Any]
 ) -> dict[str, Any]:
-    """Start a run, send SIGINT once the first batch's two persons have new markers and the
-    second batch is being fitted, wait for the exit. The marker is written a few milliseconds
-    before the person's bookkeeping ends (milliseconds); the signal goes 0.1 s after the
-    markers. With 3 iterations per stage the second batch's fit had ended by then on a quiet
-    machine once the forward pass got faster (the signal landed in the write), so these runs
-    use 20 (SMALL), which makes that fit several times longer than the 0.1 s."""
+    """Start a run with ``--log-batches``, send SIGINT as soon as its log says that the second
+    batch's fit started (the message goes out right before the fit), wait for the exit. The
+    first batch's markers must be new by then. A fixed delay after those markers was flaky:
+    on a quiet machine the second fit (3 iterations per stage) could end before it, and in the
+    parallel suite the run once completed. SMALL's 20 iterations per stage keep the fit much
+    longer than the 5 ms polling."""
     log = out.parent / "interrupted.log"
-    proc = _jsmplx(args, env, log)
+    proc = _jsmplx([*args, "--log-batches"], env, log)
     first = PERSONS[:2]
     deadline = time.monotonic() + 900
     while time.monotonic() < deadline and proc.poll() is None:
-        markers = [_write.read_done_marker(out, *p) for p in first]
-        if all(m is not None and m != old[p] for m, p in zip(markers, first, strict=True)):
-            time.sleep(0.1)
+        if "batch 2: fitting" in log.read_text(errors="replace"):
+            markers = [_write.read_done_marker(out, *p) for p in first]
+            assert all(m is not None and m != old[p] for m, p in zip(markers, first, strict=True))
             proc.send_signal(signal.SIGINT)
             break
-        time.sleep(0.02)
+        time.sleep(0.005)
     code = proc.wait(timeout=900)
     return _record(code, log, out)
 
