@@ -142,26 +142,55 @@ def time_per_person(model: Any, prior: Any, es: Any, b: int, opts: Any) -> float
     return (time.perf_counter() - t0) / b
 
 
-def _time_only(tb: int, d: Any, record: bool) -> None:
+def _time_only(tb: int, d: Any, record: bool, devices: str) -> None:
     """Seconds per person of the default ``fit`` with and without collision (the
-    ``time_per_person`` of the full run), with the load average."""
+    ``time_per_person`` of the full run), with the load average. ``devices``: comma-separated
+    XLA:CPU host-device counts, each timed in its own process in this run (``jsmplx fit``
+    splits the CPU into :func:`jsmplx.cpu_device_count` devices; 1 is the baseline)."""
+    import json
+    import subprocess
+    import sys
 
-    model, prior, es = procedural_model(), demo_prior(), eval_set(8)
     load0 = os.getloadavg()
-    t_on = time_per_person(model, prior, es, tb, d)
-    t_off = time_per_person(model, prior, es, tb, jsmplx.FitOptions(use_collision=False))
+    rows = []
+    for n in [int(x) for x in devices.split(",") if x]:
+        env = dict(os.environ)
+        env.pop("XLA_FLAGS", None)
+        cmd = [sys.executable, "-m", "benchmarks.hypotheses", "--time-child", str(n),
+               "--time-batch", str(tb)]  # fmt: skip
+        out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
+        rows.append(json.loads(out.strip().splitlines()[-1]))
+        print(rows[-1], flush=True)
     load1 = os.getloadavg()
+    table = ["| XLA:CPU host devices | s / person, collision | s / person, no collision |",
+             "|---:|---:|---:|"]  # fmt: skip
+    table += [f"| {r['devices']} | {r['on']:.3f} | {r['off']:.3f} |" for r in rows]
     text = (f"Time per person of a compiled `jsmplx.fit` with the default options ({d.hypotheses}"
             f" hypotheses, best {d.keep} kept after stage {d.prune_after}, {d.chunk} person(s) "
-            f"per compiled call) at B = {tb}, exact 2D of the evaluation set tiled: "
-            f"**{t_on:.3f} s with collision, {t_off:.3f} s without**. With one person per call "
-            "the batch size only sets the number of calls. Load average (1/5/15 min) before "
+            f"per compiled call and device) at B = {tb}, exact 2D of the evaluation set tiled, "
+            "each device count in its own process of this run (`jax_num_cpu_devices`; 1 is the "
+            "baseline, the default of `jsmplx fit` is `jsmplx.cpu_device_count()` = "
+            f"{jsmplx.cpu_device_count()} here). With one person per call and device the batch "
+            "size only sets the number of calls. Load average (1/5/15 min) before "
             f"{load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f}, after {load1[0]:.1f} / "
-            f"{load1[1]:.1f} / {load1[2]:.1f}.")  # fmt: skip
+            f"{load1[1]:.1f} / {load1[2]:.1f}.\n\n" + "\n".join(table))  # fmt: skip
     print(text)
     if record:
         append_results("Hypotheses: time per person (time only)", text,
                        command_line("hypotheses"))
+
+
+def _time_child(n: int, tb: int, d: Any) -> None:
+    import json
+
+    import jax
+
+    jax.config.update("jax_num_cpu_devices", n)
+    model, prior, es = procedural_model(), demo_prior(), eval_set(8)
+    assert jax.local_device_count() == n
+    t_on = time_per_person(model, prior, es, tb, d)
+    t_off = time_per_person(model, prior, es, tb, jsmplx.FitOptions(use_collision=False))
+    print(json.dumps({"devices": n, "on": t_on, "off": t_off}))
 
 
 def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts: Any) -> str:
@@ -225,13 +254,21 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--time-only", action="store_true",
                     help="only the time per person with the defaults, with and without "
                          "collision, at --time-batch persons")
+    ap.add_argument("--devices", default=None,
+                    help="--time-only: host-device counts to time, comma-separated (default: "
+                    "1 and jsmplx.cpu_device_count())")
+    ap.add_argument("--time-child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     d = jsmplx.FitOptions()
     ks = [int(k) for k in args.ks.split(",") if k]
     rtols = [float(r) for r in args.rtols.split(",") if r]
     n, tb = args.frames, args.time_batch
+    if args.time_child is not None:
+        _time_child(args.time_child, tb, d)
+        return
     if args.time_only:
-        _time_only(tb, d, not args.no_write)
+        devices = args.devices or ",".join(sorted({"1", str(jsmplx.cpu_device_count())}))
+        _time_only(tb, d, not args.no_write, devices)
         return
     if args.quick:
         n, ks, rtols, tb = 4, [1, d.hypotheses], [], 8

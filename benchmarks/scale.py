@@ -84,22 +84,34 @@ def run_fit(
 
 def small_job(n: int, argv: list[str] | None, record: bool) -> None:
     """A user's small job: ``jsmplx fit`` of ``n`` frames with a fresh cache folder (cold:
-    everything compiled), then the same command again (warm: programs from the cache)."""
+    everything compiled), then the same command again (warm: programs from the cache). The
+    baseline in the same run is the same pair with ``--cpu-devices 1`` (one XLA:CPU device, as
+    before the command line split the CPU into host devices)."""
+    from jsmplx import cpu_device_count
+
     load0 = os.getloadavg()
+    configs = [("--cpu-devices 1 (baseline)", ["--cpu-devices", "1"]),
+               (f"default ({cpu_device_count()} host devices)", [])]  # fmt: skip
+    runs = []
     with tempfile.TemporaryDirectory() as tmp:
         root = pathlib.Path(tmp)
         data = write_base(root / "data", n)
-        runs = [run_fit(data, root / f"out{k}", root / "cache", []) for k in range(2)]
+        for c, (label, extra) in enumerate(configs):
+            for k, kind in enumerate(("cold (fresh cache)", "warm (same cache)")):
+                r = run_fit(data, root / f"out{c}{k}", root / f"cache{c}", extra)
+                runs.append((f"{label}, {kind}", r))
+                print(f"{label}, {kind}: {r['wall_s']:.1f} s", flush=True)
     load1 = os.getloadavg()
     rows = ["| run | wall (s) | engine init (s) | fit (s) | render + write (s) | other (s) |",
             "|---|---|---|---|---|---|"]  # fmt: skip
-    for name, r in zip(("cold (fresh cache)", "warm (same cache)"), runs, strict=True):
+    for name, r in runs:
         rest = r["wall_s"] - r["engine_init_s"] - r["fit_s"] - r["render_s"] - r["write_s"]
         rows.append(f"| {name} | {r['wall_s']:.1f} | {r['engine_init_s']:.1f} | {r['fit_s']:.1f} "
                     f"| {r['render_s'] + r['write_s']:.1f} | {rest:.1f} |")  # fmt: skip
     body = (
         f"`jsmplx fit` of {n} synthetic frames with the default options, as a user runs it: "
-        "first with an empty JSMPLX_CACHE folder, then again with the same folder. 'other' is "
+        "first with an empty JSMPLX_CACHE folder, then again with the same folder; once with "
+        "one XLA:CPU device (baseline) and once with the default host devices. 'other' is "
         "start-up (imports, scan) and exit. Load average (1 min) "
         f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end on {os.cpu_count()} cores: "
         "upper bounds when loaded.\n\n" + "\n".join(rows)

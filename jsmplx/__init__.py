@@ -16,6 +16,7 @@ from . import priors as priors
 from . import sequence as sequence
 from . import vposer as vposer
 from ._backend import backend_choices as backend_choices
+from ._backend import cpu_device_count as cpu_device_count
 from ._camera import estimate_depth as estimate_depth
 from ._camera import project as project
 from ._cli import main as main
@@ -117,6 +118,7 @@ __all__ = [
     "synthetic",
     "vposer",
     "backend_choices",
+    "cpu_device_count",
     "estimate_depth",
     "project",
     "main",

@@ -9,7 +9,10 @@ Each choice is taken from ``jax.default_backend()`` (``"cpu"``, ``"gpu"`` / ``"c
   "Collision"); an accelerator runs the batched form in parallel;
 * how many intersecting triangle pairs are kept per mesh;
 * the default number of persons per compiled batch (a CPU is saturated by a few rows, an
-  accelerator needs hundreds to fill).
+  accelerator needs hundreds to fill);
+* how many host devices the command line splits a CPU into (:func:`cpu_device_count`): a
+  one-person fit program does not keep several cores busy, so ``jsmplx fit`` splits the CPU
+  into XLA:CPU host devices and :func:`jsmplx._fit.fit` runs one person per device at once.
 
 The environment variable ``JSMPLX_COLLISION_BATCHING`` (``map`` or ``vmap``) overrides the
 first choice, for benchmarks that compare both forms on one device.
@@ -25,6 +28,7 @@ __all__ = [
     "backend_choices",
     "collision_batching",
     "collision_capacity",
+    "cpu_device_count",
     "default_batch_size",
 ]
 
@@ -79,3 +83,23 @@ def collision_capacity(backend: str | None = None) -> int:
 def default_batch_size(backend: str | None = None) -> int:
     """Persons per compiled batch when neither the command line nor a config file sets it."""
     return backend_choices(backend).batch_size
+
+
+def cpu_device_count(cores: int | None = None) -> int:
+    """Host devices for ``jsmplx fit`` on a CPU: the largest power of two ≤ min(cores, 8).
+
+    ``cores`` defaults to the cores this process may run on. A one-person fit program keeps
+    about one core busy, so each device fits its own person at the same time. Measured on the
+    2-core CPU (benchmarks/RESULTS.md, "Hypotheses: time per person (time only)"), seconds per
+    person with the default search and collision, two runs: 1.29 / 1.13 on one device,
+    0.66 / 0.58 on two, 0.60 / 0.62 on four (two devices per core: no gain beyond the noise).
+    A power of two divides the CPU default batch of 8 persons, so no device fits padding."""
+    if cores is None:
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):  # not on Linux
+            cores = os.cpu_count() or 1
+    n = 1
+    while n * 2 <= min(max(1, int(cores)), 8):
+        n *= 2
+    return n

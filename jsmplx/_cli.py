@@ -262,6 +262,15 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
                    help="a message as each batch's fit starts (batch number, persons, gender)")
     g.add_argument("-q", "--quiet", action="store_true", help="no messages (summary.json only)")
     g.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=None,
+        metavar="N",
+        help="split a CPU into N XLA host devices, one person fitted on each at once (default: "
+        "the largest power of two <= min(cores, 8); 1: one device; ignored on a GPU and when "
+        "XLA_FLAGS already sets xla_force_host_platform_device_count)",
+    )
+    g.add_argument(
         "--no-compile-cache",
         dest="compile_cache",
         action="store_false",
@@ -759,6 +768,27 @@ def _enable_compile_cache(args: argparse.Namespace) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+def _configure_cpu_devices(args: argparse.Namespace) -> None:
+    """Split a CPU into host devices before JAX starts (:func:`jsmplx._backend.cpu_device_count`).
+
+    Only the CPU backend reads ``jax_num_cpu_devices``; on a machine with a GPU the fit runs on
+    the GPU's devices as before. Left alone when ``XLA_FLAGS`` sets the count itself, and when
+    JAX is already running in this process (``main`` called from Python after JAX work)."""
+    want = getattr(args, "cpu_devices", None)
+    if want is not None and want < 1:
+        raise SystemExit(f"jsmplx: error: --cpu-devices {want}: expected a count >= 1")
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    import jax
+
+    from ._backend import cpu_device_count
+
+    try:
+        jax.config.update("jax_num_cpu_devices", cpu_device_count() if want is None else want)
+    except RuntimeError:  # backends already initialised: keep the devices this process has
+        pass
+
+
 def main(
     argv: Sequence[str] | None = None,
     *,
@@ -780,6 +810,7 @@ def main(
         parser.print_help()
         return 2
     if args.command in ("fit", "demo"):
+        _configure_cpu_devices(args)
         _enable_compile_cache(args)
     if args.command == "fit":
         return _cmd_fit(args, engine_factory)

@@ -708,8 +708,19 @@ def _sharded_call(
 ) -> FitResult:  # fmt: skip
     """:func:`fit_persons` on ``len(devices) · opts.chunk`` persons, each device fitting its
     own ``opts.chunk`` (``shard_map`` over a 1-D mesh named ``batch``): every person still runs
-    the one-chunk program."""
+    the one-chunk program. The ``shard_map`` runs inside one compiled, cached program
+    (:func:`_fit_persons_sharded`); called eagerly, it was traced and compiled again at every
+    call (about 35 s a call on the 2-core CPU with two host devices)."""
     mesh = Mesh(np.asarray(devices), ("batch",))
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    return _fit_persons_sharded(problem, schedule, jax.device_put(data, sharding), hyp, opts, mesh)
+
+
+@eqx.filter_jit
+def _fit_persons_sharded(
+    problem: FitProblem, schedule: StageWeights, data: FrameData, hyp: Hypotheses,
+    opts: FitOptions, mesh: Mesh,
+) -> FitResult:  # fmt: skip
     rep, dyn = PartitionSpec(), PartitionSpec("batch")
     shared, static = eqx.partition((problem, schedule, hyp), eqx.is_array)
 
@@ -718,8 +729,7 @@ def _sharded_call(
         return fit_persons(pr, sc, d, hy, opts)
 
     sharded = jax.shard_map(local, mesh=mesh, in_specs=(rep, dyn), out_specs=dyn, check_vma=False)
-    sharding = NamedSharding(mesh, dyn)
-    return sharded(shared, jax.device_put(data, sharding))
+    return sharded(shared, data)
 
 
 def fit(

@@ -311,6 +311,14 @@ class RunSummary:
 # --------------------------------------------------------------------------------------------
 
 
+def _devices() -> dict[str, Any]:
+    """The platform and local devices the fit programs run on (``summary.json``: a CPU is
+    split into host devices by the command line, :func:`jsmplx._backend.cpu_device_count`)."""
+    import jax
+
+    return {"platform": jax.default_backend(), "local_devices": jax.local_device_count()}
+
+
 class _Log:
     """One-line messages to stderr that do not break the progress bar."""
 
@@ -686,6 +694,7 @@ def run_fit(
                             f"engine factory returned {type(eng).__name__} without fit_batch"
                         )
                     engines[g] = eng
+                    summary.extra.setdefault("devices", _devices())
                 except Exception as err:  # noqa: BLE001 - any model/checkpoint problem
                     dead[g] = _one_line(err, with_type=False)
                     src = str(options.model_folder or "embedded body model")

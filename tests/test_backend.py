@@ -38,6 +38,13 @@ def test_choices_follow_the_backend(monkeypatch: pytest.MonkeyPatch) -> None:
         jsmplx.backend_choices()
 
 
+def test_cpu_device_count_is_a_power_of_two_that_divides_the_cpu_batch() -> None:
+    counts = [jsmplx.cpu_device_count(c) for c in (0, 1, 2, 3, 4, 6, 8, 12, 16, 64)]
+    assert counts == [1, 1, 2, 2, 4, 4, 8, 8, 8, 8]
+    assert all(jsmplx.backend_choices("cpu").batch_size % n == 0 for n in counts)
+    assert 1 <= jsmplx.cpu_device_count() <= max(1, os.cpu_count() or 1)
+
+
 def test_vmap_detection_equals_map(monkeypatch: pytest.MonkeyPatch) -> None:
     v, f, parts = demo_body(arm_flex=2.2, torso_subdiv=2, head_subdiv=1, limb_subdiv=1)
     sc = SelfCollision(

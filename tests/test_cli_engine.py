@@ -35,18 +35,21 @@ import pytest
 import trimesh
 from PIL import Image
 
+import jsmplx
 from jsmplx import _write
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMALL = ["--maxiters", "20", "--no-collision", "--batch-size", "2", "--no-progress"]
 PERSONS = [("demo_00000", 0), ("demo_00001", 0), ("demo_00001", 1)]  # batches: 2 + 1 (padded)
-HIT = "Persistent compilation cache hit for 'jit_fit_persons'"
-COMPILED = "Finished XLA compilation of jit(fit_persons)"  # logged for a cache hit too
+# the fit program: fit_persons on one device, its shard_map over the CPU's host devices else
+PROGRAM = "fit_persons" if jsmplx.cpu_device_count() == 1 else "_fit_persons_sharded"
+HIT = f"Persistent compilation cache hit for 'jit_{PROGRAM}'"
+COMPILED = f"Finished XLA compilation of jit({PROGRAM})"  # logged for a cache hit too
 
 
 def _compile_s(log: str) -> float:
     """Seconds JAX spent getting the fit program (an XLA compilation or a cache load)."""
-    (sec,) = re.findall(r"Finished XLA compilation of jit\(fit_persons\) in ([0-9.]+) sec", log)
+    (sec,) = re.findall(rf"Finished XLA compilation of jit\({PROGRAM}\) in ([0-9.]+) sec", log)
     return float(sec)
 
 
@@ -179,6 +182,10 @@ def test_demo_command_fits_every_person(runs: dict[str, Any]) -> None:
     assert np.isfinite(report["accuracy_mm"]["pa_mpjpe_body_mm"])
     assert first["summary"]["persons"]["refit_changed"] == {
         "inputs": 0, "settings": 0, "unrecorded": 0}  # fmt: skip
+    # the command line splits the CPU into host devices (one person fitted on each at once)
+    devices = first["summary"]["devices"]
+    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        assert devices == {"platform": "cpu", "local_devices": jsmplx.cpu_device_count()}
     for stem, person in PERSONS:
         res = _load(_write.person_paths(out, stem, person)["pkl"])
         for key in ("camera_rotation", "camera_translation", "betas", "global_orient",
@@ -242,7 +249,7 @@ def test_editing_one_keypoint_file_refits_exactly_that_frame(runs: dict[str, Any
 def test_second_run_reuses_the_persistent_compile_cache(runs: dict[str, Any]) -> None:
     first, edited, resumed = runs["first"], runs["edited"], runs["resumed"]
     assert HIT not in first["log"]  # fresh cache: compiled, and the program kept
-    assert any(n.startswith("jit_fit_persons-") for n in runs["entries_first"])
+    assert any(n.startswith(f"jit_{PROGRAM}-") for n in runs["entries_first"])
     assert HIT in edited["log"]  # the next process loads it
     assert runs["entries_edited"] == runs["entries_first"]  # nothing new was written
     # measured on 2 shared cores: compilation 48.6 s, cache loads 0.75-1.7 s (load average 7);

@@ -109,12 +109,13 @@ def _body_error_mm(joints, gt):
 def test_accuracy_against_ground_truth_and_mean_pose(run):
     err = _body_error_mm(run["full_joints"], run["gt"])
     base = _body_error_mm(np.broadcast_to(run["rest"], run["gt"].shape), run["gt"])
-    # measured (float32, defaults, these 8 frames, 2026-12-16): body PA-MPJPE median 49.6 mm,
-    # max 129.4 mm; the mean pose: median 188.5 mm; median 2D body reprojection 3.69 px
-    assert np.median(err) < 1.5 * 49.6, err
-    assert err.max() < 1.5 * 129.4, err
+    # measured (float32, defaults, these 8 frames, 2026-12-16 15:25, the sharded fit compiled
+    # once): body PA-MPJPE median 50.2 mm, max 127.2 mm; the mean pose: median 188.5 mm;
+    # median 2D body reprojection 3.16 px (the earlier eager sharded call: 49.6, 129.4, 3.69)
+    assert np.median(err) < 1.5 * 50.2, err
+    assert err.max() < 1.5 * 127.2, err
     assert np.median(err) < 0.5 * np.median(base), (err, base)
-    assert np.median(run["px"]) < 1.5 * 3.69, run["px"]
+    assert np.median(run["px"]) < 1.5 * 3.16, run["px"]
     # every stage ends at or below its start; the winner has the lowest final loss
     assert np.all(run["losses"] <= run["starts"] * (1 + 1e-6))
     np.testing.assert_array_equal(run["loss"], np.min(run["hyp_losses"], axis=1))
@@ -136,8 +137,8 @@ def test_sharded_fit_is_close_to_one_device_fit(run):
     """``fit()`` over two host devices (shard_map, one chunk per device) against
     :func:`fit_persons` on one device: a different compiled program, so different round-off
     and, with near-equal losses, other winners. Measured: body PA-MPJPE differences 0.6–4.8
-    mm over the 4 persons with chunks of 4, 0.1–3.9 mm with one-person chunks (asserted: under
-    1.5 × 4.8 mm)."""
+    mm over the 4 persons with chunks of 4, 0.1–3.9 mm with one-person chunks, 0.1–4.0 mm
+    with the sharded call compiled once (asserted: under 1.5 × 4.8 mm)."""
     e_sh = _body_error_mm(run["full_joints"][:4], run["gt"][:4])
     e_one = _body_error_mm(run["one_joints"], run["gt"][:4])
     assert np.abs(e_sh - e_one).max() < 1.5 * 4.8, (e_sh, e_one)
@@ -146,9 +147,11 @@ def test_sharded_fit_is_close_to_one_device_fit(run):
 def test_collision_term_is_active_in_its_stages(run):
     """The collision term enters stages 4 and 5 only. Measured on these frames, intersecting
     triangle pairs of the final meshes (BVH detector, checked against the all-pairs oracle in
-    test_collision.py): 458 with the term, 417 without: under the current defaults (60
-    iterations per collision stage, the winner chosen by the loss) it does not reduce them,
-    so this test asserts only that the term acts (README, "Collision term")."""
+    test_collision.py): 441 with the term, 582 without (2026-12-16 15:25); an earlier run,
+    whose sharded program differed only in round-off, had 458 with and 417 without. Under the
+    current defaults (60 iterations per collision stage, the winner chosen by the loss) the
+    reduction is not stable, so this test asserts only that the term acts (README, "Collision
+    term")."""
     assert np.all(run["terms_off"] == 0)
     assert np.all(run["terms_on"][:, :3] == 0) and run["terms_on"][:, 3:].max() > 0
-    assert run["pairs_off"].sum() > 0 and run["pairs_on"].sum() < 1.5 * 458
+    assert run["pairs_off"].sum() > 0 and run["pairs_on"].sum() < 1.5 * 441
