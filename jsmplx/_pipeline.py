@@ -23,7 +23,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -654,13 +654,15 @@ def run_fit(
         dead: dict[str, str] = {}
         images = _ImageCache()
         k = num_targets(config.use_face_contour)
+        # faces of the persons written by this run, per frame, until its scene is drawn
+        scene_faces: dict[str, dict[int, np.ndarray]] = {}
 
         def person_done(row: PersonRow) -> None:
             left[row.frame] -= 1
             if left[row.frame] == 0 and options.render:
                 t0 = time.perf_counter()
                 with _defer_interrupt():
-                    _scene_after_frame(out, row, images, log)
+                    _scene_after_frame(out, row, images, log, scene_faces.pop(row.frame, None))
                 timing["render_s"] += time.perf_counter() - t0
             if left[row.frame] == 0 and progress is not None:
                 progress.update(1)
@@ -757,7 +759,8 @@ def run_fit(
                 phase = "write"
                 with _defer_interrupt():  # Ctrl-C lands after this person is complete
                     fp = fingerprint[row.frame, row.person]
-                    if _write_one(options, row, res, out, images, timing, fail, log, fp):
+                    if _write_one(options, row, res, out, images, timing, fail, log, fp,
+                                  scene_faces):  # fmt: skip
                         summary.persons_fitted += 1
                         frame_fitted.add(row.frame)
                         summary.fitted.append(
@@ -795,9 +798,11 @@ def _write_one(
     fail: Callable[[Failure], None],
     log: Callable[[str], None],
     fingerprint: dict[str, str] | None = None,
+    scene_faces: dict[str, dict[int, np.ndarray]] | None = None,
 ) -> bool:
     """Render and write one person (its done-marker records ``fingerprint``); any error
-    becomes a failure (returns ``False``)."""
+    becomes a failure (returns ``False``). A written person's faces go into ``scene_faces``
+    for the frame's scene picture."""
     try:
         d = result_to_dict(res, row, options)
         faces = np.asarray(res.faces, np.int64)
@@ -851,6 +856,8 @@ def _write_one(
             fingerprint=fingerprint,
         )
         timing["write_s"] += time.perf_counter() - t0
+        if scene_faces is not None and options.render:
+            scene_faces.setdefault(row.frame, {})[row.person] = faces
         return True
     except KeyboardInterrupt:
         raise
@@ -912,16 +919,20 @@ def _finish(
 
 
 def _camera_vertices_from_files(
-    npz: dict[str, np.ndarray], obj_path: pathlib.Path
+    npz: dict[str, np.ndarray], obj_path: pathlib.Path, faces: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame vertices and faces of a saved person (vertices from the npz if saved,
-    else from the mesh file, whose convention is undone)."""
+    else from the mesh file, whose convention is undone). ``faces``: the person's faces when
+    the caller has them (a person fitted in this run); with vertices in the npz the mesh file
+    is then not read (parsing it took about 0.1 s a person)."""
+    rot = np.asarray(npz["camera_rotation"], np.float64).reshape(3, 3)
+    t = np.asarray(npz["camera_translation"], np.float64).reshape(3)
+    if faces is not None and "vertices" in npz:
+        return mesh_vertices(npz["vertices"], rot, t, "camera"), np.asarray(faces, np.int64)
     import trimesh
 
     mesh = trimesh.load(obj_path, process=False, force="mesh")
     faces = np.asarray(mesh.faces, np.int64)
-    rot = np.asarray(npz["camera_rotation"], np.float64).reshape(3, 3)
-    t = np.asarray(npz["camera_translation"], np.float64).reshape(3)
     if "vertices" in npz:
         return mesh_vertices(npz["vertices"], rot, t, "camera"), faces
     v = np.asarray(mesh.vertices, np.float64)
@@ -940,15 +951,20 @@ def scene_path(output_folder: pathlib.Path, image: str) -> pathlib.Path:
 
 
 def write_scene(
-    output_folder: pathlib.Path, image_stem: str, image: np.ndarray | None = None
+    output_folder: pathlib.Path,
+    image_stem: str,
+    image: np.ndarray | None = None,
+    faces: Mapping[int, np.ndarray] | None = None,
 ) -> pathlib.Path | None:
     """Render the scene picture of one image from its saved results and write it atomically.
 
     Every ``results/<image>/<person>.npz`` with its mesh is read back (so persons fitted by an
     earlier, resumed run are included) and all are drawn into one z-buffer
     (:func:`jsmplx._render.render_scene`) over ``image`` (grey when ``None`` or of another
-    size; ``None`` tries the image path saved in the results). Returns the path written, or
-    ``None`` when the image has no saved person.
+    size; ``None`` tries the image path saved in the results). ``faces`` maps person numbers
+    fitted by this process to their faces, so their mesh files need not be parsed again (the
+    vertices still come from the saved results, so the picture is the same as from files).
+    Returns the path written, or ``None`` when the image has no saved person.
     """
     from ._render import render_scene
 
@@ -962,7 +978,8 @@ def write_scene(
         obj = person_paths(out, image_stem, int(f.stem))["obj"]
         if not obj.is_file():
             continue
-        meshes.append(_camera_vertices_from_files(npz, obj))
+        known = None if faces is None else faces.get(int(f.stem))
+        meshes.append(_camera_vertices_from_files(npz, obj, known))
         if cam is None:
             w, h = (int(x) for x in npz["image_size"])
             cam = (float(npz["focal_length"]), np.asarray(npz["camera_center"]), (w, h))
@@ -985,7 +1002,11 @@ def write_scene(
 
 
 def _scene_after_frame(
-    out: pathlib.Path, row: PersonRow, images: _ImageCache, log: Callable[[str], None]
+    out: pathlib.Path,
+    row: PersonRow,
+    images: _ImageCache,
+    log: Callable[[str], None],
+    faces: Mapping[int, np.ndarray] | None = None,
 ) -> None:
     """The scene picture once the last person of ``row.frame`` is done; a problem is logged."""
     try:
@@ -995,7 +1016,7 @@ def _scene_after_frame(
                 image = images.get(row.image_path)
             except Exception:  # noqa: BLE001 - reported with the person's overlay already
                 image = None
-        write_scene(out, row.frame, image)
+        write_scene(out, row.frame, image, faces)
     except KeyboardInterrupt:
         raise
     except Exception as err:  # noqa: BLE001 - a scene problem must not stop the run
