@@ -763,6 +763,9 @@ def _enable_compile_cache(args: argparse.Namespace) -> None:
         _err(f"{path}: compile cache disabled ({err.strerror or err})")
         return
     jax.config.update("jax_compilation_cache_dir", str(path))
+    from ._export import set_cache_dir
+
+    set_cache_dir(path.parent / "export")  # serialised fit programs: no tracing next time
     # keep every program, also the many that compile in well under JAX's default 1 s threshold
     # (a warm run then compiles nothing)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -24,12 +24,13 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, PartitionSpec
 from jaxtyping import Array, Float
 
 from . import _backend
 from . import collision as _collision
 from ._camera import estimate_depth
+from ._export import call_fit_program
 from ._forward import forward
 from ._model import SMPLXModel
 from ._objective import (
@@ -702,25 +703,16 @@ def _needs_flip(targets: np.ndarray, threshold: float) -> np.ndarray:
     return seen & (dist < threshold)
 
 
-def _sharded_call(
-    problem: FitProblem, schedule: StageWeights, data: FrameData, hyp: Hypotheses,
-    opts: FitOptions, devices: Sequence[Any],
-) -> FitResult:  # fmt: skip
-    """:func:`fit_persons` on ``len(devices) · opts.chunk`` persons, each device fitting its
-    own ``opts.chunk`` (``shard_map`` over a 1-D mesh named ``batch``): every person still runs
-    the one-chunk program. The ``shard_map`` runs inside one compiled, cached program
-    (:func:`_fit_persons_sharded`); called eagerly, it was traced and compiled again at every
-    call (about 35 s a call on the 2-core CPU with two host devices)."""
-    mesh = Mesh(np.asarray(devices), ("batch",))
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    return _fit_persons_sharded(problem, schedule, jax.device_put(data, sharding), hyp, opts, mesh)
-
-
 @eqx.filter_jit
 def _fit_persons_sharded(
     problem: FitProblem, schedule: StageWeights, data: FrameData, hyp: Hypotheses,
     opts: FitOptions, mesh: Mesh,
 ) -> FitResult:  # fmt: skip
+    """:func:`fit_persons` on ``len(mesh.devices) · opts.chunk`` persons, each device fitting
+    its own ``opts.chunk`` (``shard_map`` over the 1-D mesh ``batch``), inside one compiled,
+    cached program: every person still runs the one-chunk program. (Called eagerly, outside a
+    ``jit``, the ``shard_map`` was traced and compiled again at every call: about 35 s a call
+    on the 2-core CPU with two host devices.)"""
     rep, dyn = PartitionSpec(), PartitionSpec("batch")
     shared, static = eqx.partition((problem, schedule, hyp), eqx.is_array)
 
@@ -798,10 +790,7 @@ def fit(
         idx = np.arange(s, min(s + unit, p))
         pad = np.concatenate([idx, np.full(unit - idx.size, idx[0])])
         d = jax.tree_util.tree_map(lambda x, pad=pad: x[pad], data)
-        if len(devices) > 1:
-            res = _sharded_call(problem, schedule, d, hyp, options, devices)
-        else:
-            res = fit_persons(problem, schedule, d, hyp, options)
+        res = call_fit_program(problem, schedule, d, hyp, options, devices)
         # the next chunk is dispatched before this one is read back (JAX's asynchronous
         # dispatch), so the device does not wait while the host copies results out
         in_flight.append((res, idx.size))

@@ -41,8 +41,9 @@ from jsmplx import _write
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMALL = ["--maxiters", "20", "--no-collision", "--batch-size", "2", "--no-progress"]
 PERSONS = [("demo_00000", 0), ("demo_00001", 0), ("demo_00001", 1)]  # batches: 2 + 1 (padded)
-# the fit program: fit_persons on one device, its shard_map over the CPU's host devices else
-PROGRAM = "fit_persons" if jsmplx.cpu_device_count() == 1 else "_fit_persons_sharded"
+# the fit program, as the command line runs it: deserialised from $JSMPLX_CACHE/export
+# (jsmplx._export), so JAX compiles (or loads from its cache) the call of the exported program
+PROGRAM = "call_exported"
 HIT = f"Persistent compilation cache hit for 'jit_{PROGRAM}'"
 COMPILED = f"Finished XLA compilation of jit({PROGRAM})"  # logged for a cache hit too
 
@@ -121,7 +122,10 @@ def _load(path: pathlib.Path) -> dict[str, Any]:
 
 
 def _cache_entries(env: dict[str, str]) -> set[str]:
-    return {p.name for p in (pathlib.Path(env["JSMPLX_CACHE"]) / "xla").iterdir()}
+    """Compiled programs and serialised fit programs in the private cache."""
+    root = pathlib.Path(env["JSMPLX_CACHE"])
+    return {p.name for p in (root / "xla").iterdir()} | {
+        f"export/{p.name}" for p in (root / "export").iterdir()}  # fmt: skip
 
 
 def _interrupt_after_first_batch(
@@ -250,6 +254,8 @@ def test_second_run_reuses_the_persistent_compile_cache(runs: dict[str, Any]) ->
     first, edited, resumed = runs["first"], runs["edited"], runs["resumed"]
     assert HIT not in first["log"]  # fresh cache: compiled, and the program kept
     assert any(n.startswith(f"jit_{PROGRAM}-") for n in runs["entries_first"])
+    # one serialised fit program, found and reused by the later processes (no new file)
+    assert len([n for n in runs["entries_first"] if n.startswith("export/fit-")]) == 1
     assert HIT in edited["log"]  # the next process loads it
     assert runs["entries_edited"] == runs["entries_first"]  # nothing new was written
     # measured on 2 shared cores: compilation 48.6 s, cache loads 0.75-1.7 s (load average 7);

@@ -4,6 +4,7 @@ keys. Sharding, batch invariance and accuracy under the defaults: test_fit_synth
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -272,3 +273,36 @@ def test_summary_records_the_search_and_the_capped_stages():
                           "hypothesis_losses": [5.0, None, 3.0], "stages_capped": [1]}  # fmt: skip
     assert entries[2]["stages_capped"] == [0, 2]
     assert summary.to_json()["fit"] == {"persons_with_capped_stages": 2}
+
+
+def test_serialised_fit_program_equals_the_traced_one(model, batch, tmp_path):
+    """With an export folder (the command line sets one next to its compile cache), ``fit``
+    serialises its program on first use and later processes deserialise it instead of tracing
+    (:mod:`jsmplx._export`). The oracle is the traced program: results must be bit-for-bit
+    equal, written from a fresh export and from the file read back (the in-process copy
+    dropped); a corrupt file is replaced, not trusted; other options get another file."""
+    from jsmplx import _export
+
+    kw = dict(prior=BodyPrior(kind="l2"), options=OPTS)
+    sizes = np.tile([1000.0, 800.0], (2, 1))
+    ref = fit(model, batch[:2], sizes, **kw)
+    try:
+        _export.set_cache_dir(tmp_path)
+        first = fit(model, batch[:2], sizes, **kw)
+        (path,) = tmp_path.glob("fit-*.jaxexport")
+        _export._LOADED.clear()
+        again = fit(model, batch[:2], sizes, **kw)  # from the file
+        _export._LOADED.clear()
+        path.write_bytes(b"not a program")
+        repaired = fit(model, batch[:2], sizes, **kw)
+        assert path.stat().st_size > 10_000  # exported again and rewritten
+        other = fit(model, batch[:2], sizes, prior=BodyPrior(kind="l2"),
+                    options=dataclasses.replace(OPTS, max_iters=9))  # fmt: skip
+        assert len(list(tmp_path.glob("fit-*.jaxexport"))) == 2
+    finally:
+        _export.set_cache_dir(None)
+        _export._LOADED.clear()
+    for out in (first, again, repaired):
+        for key in ("joints", "var_body", "loss", "hypothesis", "stage_steps"):
+            np.testing.assert_array_equal(out[key], ref[key], err_msg=key)
+    assert other["stage_steps"].max() <= 9
