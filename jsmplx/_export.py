@@ -8,11 +8,13 @@ cache), :func:`call_fit_program` serialises the exported fit program of one call
 later processes deserialise it (milliseconds) instead of tracing it again.
 
 A file is named by a SHA-256 digest of everything the program depends on: the source of every
-``jsmplx`` module, the JAX and jaxlib versions, the backend, device kind and count, the fit
-options, the tree structure of the inputs with their static fields (model counts, collision
-capacities, prior kind, …) and the shapes and dtypes of the array inputs. Array values are
-inputs of the program, not part of it. Any failure to export, write, read or call falls back
-to the traced program; a file that cannot be read is replaced.
+``jsmplx`` module, the JAX and jaxlib versions, the backend, device kind and count, the JAX
+settings that change a traced program (x64, default matmul precision), the backend choices
+of :mod:`jsmplx._backend` (collision batching, which ``JSMPLX_COLLISION_BATCHING`` can
+override), the fit options, the tree structure of the inputs with their static fields (model
+counts, collision capacities, prior kind, …) and the shapes and dtypes of the array inputs.
+Array values are inputs of the program, not part of it. Any failure to export, write, read or
+call falls back to the traced program; a file that cannot be read is replaced.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ import jax
 import jaxlib
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from . import _backend
 
 __all__ = ["set_cache_dir", "cache_dir", "call_fit_program", "source_digest"]
 
@@ -103,6 +107,8 @@ def call_fit_program(
         h = hashlib.sha256()
         for part in (
             source_digest(), jax.__version__, jaxlib.__version__, dev.platform,
+            jax.config.jax_enable_x64, jax.config.jax_default_matmul_precision,
+            repr(_backend.backend_choices()),
             getattr(dev, "device_kind", ""), len(devices), repr(opts), repr(s_tree),
             repr(s_static_tree), repr(s_static), repr(d_tree),
             [(tuple(np.shape(x)), str(x.dtype)) for x in s_leaves + d_leaves],

@@ -748,6 +748,8 @@ def fit(
     depend on ``batch_size`` (kept for the command line; it no longer changes the program),
     on padding or on the other persons. With several local devices, ``devices × chunk``
     persons go out per call, one chunk per device (``shard_map``), the last call padded.
+    When a folder for serialised programs is set (the command line sets one, see
+    :mod:`jsmplx._export`), the call's program is read from it instead of being traced again.
     Returns a dict of numpy arrays with a leading person axis: the fitted variables,
     ``body_pose`` (63), ``full_pose``, ``joints``, ``vertices``, ``stage_losses``,
     ``stage_steps``, ``stage_capped`` (the stage stopped on its cap, not its tolerance),

@@ -288,6 +288,7 @@ def test_serialised_fit_program_equals_the_traced_one(model, batch, tmp_path):
     ref = fit(model, batch[:2], sizes, **kw)
     try:
         _export.set_cache_dir(tmp_path)
+        _export._LOADED.clear()  # an earlier test of this process may have loaded it
         first = fit(model, batch[:2], sizes, **kw)
         (path,) = tmp_path.glob("fit-*.jaxexport")
         _export._LOADED.clear()
