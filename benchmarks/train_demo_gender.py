@@ -1,20 +1,22 @@
 """Train the demonstration gender classifier shipped as ``jsmplx/data/gender_demo.npz``.
 
 No licensed data and no ImageNet weights can ship, so the demo is a *narrow* ResNet-18 (stem
-width 4 instead of 64: the same 18-layer topology with 1/16 of the channels, ~1/256 of the
+width 8 instead of 64: the same 18-layer topology with 1/8 of the channels, ~1/64 of the
 weights) trained on rendered crops of the male and female procedural bodies
 (:func:`jsmplx.gender.render_crops`: random poses, shapes, cameras, lighting, clothing colours
 and backgrounds; §9.1 crop criteria). Training follows §9.2 (head alone 2 epochs at each of
 1e-3..1e-6, then the whole net 2 epochs at each of 5e-5..1e-7, Adam, cross-entropy + L2), after
 a from-scratch stage of the whole network that stands in for the ImageNet initialisation: the
-same loss plus the regression of body measurements in the crop (:func:`body_measurements`,
-from the renders' exact keypoints) through a throw-away linear head, with a cosine-decayed
-learning rate. Held-out crops come from other seeds (other bodies, poses and cameras); the
-script reports, overall and per gender, the held-out accuracy, the share accepted at
-confidence 0.9 and the accuracy among those, with the classifier file it replaces evaluated on
-the same crops as the baseline.
+same loss plus two auxiliary tasks on the renders' exact keypoints, through throw-away heads:
+the regression of body measurements in the crop (:func:`body_measurements`) and heatmaps of
+the 15 main joints from the stride-8 and stride-16 stage maps
+(:func:`jsmplx.gender.heatmap_loss`), with a cosine-decayed learning rate. Held-out crops
+come from other seeds (other bodies, poses and cameras); the script reports, overall and per
+gender, the held-out accuracy, the share accepted at confidence 0.9 and the accuracy among
+those, with the classifier file it replaces evaluated on the same crops as the baseline.
 
-    python -m benchmarks.train_demo_gender [--frames 1500 --test-frames 300 --width 4]
+    python -m benchmarks.train_demo_gender [--renders 1500@0,4000@1000,4000@2000]
+        [--test-frames 300 --width 8 --heatmap-weight 1]
 """
 
 from __future__ import annotations
@@ -51,28 +53,44 @@ def body_measurements(kps: np.ndarray, size: int = gender.INPUT_SIZE) -> np.ndar
     return d[:, iu[0], iu[1]]
 
 
-def make_data(frames: int, seed: int) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
-    """Crops of ``frames`` male and ``frames`` female renders; labels; rejected count; the
-    exact keypoints in the crops."""
+def make_data(
+    frames: int | list[tuple[int, int]], seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+    """Crops of ``frames`` male and ``frames`` female renders (or of each ``(count, seed)``
+    chunk of a list, per gender); labels; rejected count; the exact keypoints in the crops."""
+    chunks = [(frames, seed)] if isinstance(frames, int) else frames
     xs, ys, ks, rej = [], [], [], 0
-    for label, g in enumerate(gender.CLASSES):
-        t0 = time.perf_counter()
-        c, r, k = gender.render_crops(frames, g, seed=seed + 7919 * label, with_keypoints=True)
-        print(f"rendered {frames} {g} frames: {len(c)} crops, {r} rejected "
-              f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
-        xs.append(c)
-        ys.append(np.full(len(c), label))
-        ks.append(k)
-        rej += r
+    for n, s in chunks:
+        for label, g in enumerate(gender.CLASSES):
+            t0 = time.perf_counter()
+            c, r, k = gender.render_crops(n, g, seed=s + 7919 * label, with_keypoints=True)
+            print(f"rendered {n} {g} frames (seed {s}): {len(c)} crops, {r} rejected "
+                  f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
+            xs.append(c)
+            ys.append(np.full(len(c), label))
+            ks.append(k)
+            rej += r
     return np.concatenate(xs), np.concatenate(ys), rej, np.concatenate(ks)
+
+
+def _chunks(text: str) -> list[tuple[int, int]]:
+    """``"1500@0,4000@1000"`` → ``[(1500, 0), (4000, 1000)]``: renders per gender @ seed."""
+    out = []
+    for part in text.split(","):
+        n, _, s = part.partition("@")
+        out.append((int(n), int(s or 0)))
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "jsmplx" / "data" / "gender_demo.npz"))
     ap.add_argument("--frames", type=int, default=1500, help="training renders per gender")
+    ap.add_argument("--renders", default=None, metavar="N@SEED,...",
+                    help="training renders per gender in chunks of N renders from SEED "
+                         "(replaces --frames and --seed for the training crops)")
     ap.add_argument("--test-frames", type=int, default=300, help="held-out renders per gender")
-    ap.add_argument("--width", type=int, default=4)
+    ap.add_argument("--width", type=int, default=8)
     ap.add_argument("--scratch-epochs", type=int, default=10)
     ap.add_argument("--scratch-lr", type=float, default=2e-3)
     ap.add_argument("--batch-size", type=int, default=32)
@@ -82,6 +100,8 @@ def main() -> None:
         default=1.0,
         help="weight of the body-measurement regression in the scratch stage",
     )
+    ap.add_argument("--heatmap-weight", type=float, default=1.0,
+                    help="weight of the keypoint heatmaps (15 main joints) in the scratch stage")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data-cache", default=None, help="npz to keep / reuse the rendered crops")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
@@ -105,12 +125,18 @@ def main() -> None:
         rej, rej_t = int(z["rej"]), int(z["rej_t"])
         if "frames" in z.files:  # the render counts of the cached crops
             args.frames, args.test_frames = int(z["frames"]), int(z["test_frames"])
+        if "renders" in z.files:
+            args.renders = str(z["renders"])
     else:
-        x, y, rej, kp = make_data(args.frames, args.seed)
+        x, y, rej, kp = make_data(_chunks(args.renders) if args.renders else args.frames,
+                                  args.seed)  # fmt: skip
         xt, yt, rej_t, _ = make_data(args.test_frames, args.seed + 100_003)
         if cache is not None:
             np.savez(cache, x=x, y=y, xt=xt, yt=yt, rej=rej, rej_t=rej_t, kp=kp,
-                     frames=args.frames, test_frames=args.test_frames)  # fmt: skip
+                     frames=args.frames, test_frames=args.test_frames,
+                     renders=args.renders or f"{args.frames}@{args.seed}")  # fmt: skip
+    if args.renders:
+        args.frames = sum(n for n, _ in _chunks(args.renders))
     t_data = time.perf_counter() - t0
     print(f"data: {len(x)} train crops ({rej} renders rejected by §9.1), {len(xt)} held-out "
           f"({rej_t} rejected), {t_data:.0f} s")  # fmt: skip
@@ -118,12 +144,14 @@ def main() -> None:
     config = gender.TrainConfig(
         width=args.width, scratch_epochs=args.scratch_epochs, scratch_lr=args.scratch_lr,
         batch_size=args.batch_size, seed=args.seed, aux_weight=args.aux_weight,
+        heatmap_weight=args.heatmap_weight,
     )  # fmt: skip
     t1 = time.perf_counter()
     aux = body_measurements(kp)
     aux = (aux - np.nanmean(aux, 0)) / np.nanstd(aux, 0)  # unit variance per target
     res = gender.train(x, y, config, aux_targets=aux if args.aux_weight > 0 else None,
-                       log=lambda m: print(m, flush=True))  # fmt: skip
+                       aux_keypoints=kp[:, _MAIN] if args.heatmap_weight > 0 else None,
+                       keypoint_mirror=_MIRROR, log=lambda m: print(m, flush=True))  # fmt: skip
     t_train = time.perf_counter() - t1
 
     ev = gender.evaluate(res.params, xt, yt)
@@ -170,7 +198,9 @@ def main() -> None:
             f"Rendering {t_data:.0f} s, training {t_train:.0f} s (shared 2-core machine, load "
             f"average {load0:.1f} at the start, {load[0]:.1f} at the end: upper bounds). "
             f"Schedule: {args.scratch_epochs} scratch epochs at {args.scratch_lr:g} "
-            f"(cosine decay; auxiliary body-measurement regression weighted {args.aux_weight:g}), "
+            f"(cosine decay; auxiliary body-measurement regression weighted {args.aux_weight:g}, "
+            f"keypoint heatmaps of stages {config.heatmap_stages} weighted "
+            f"{args.heatmap_weight:g}), "
             "then §9.2 (head 4×2 epochs, full 4×2 epochs); the snapshot with the best "
             "validation loss is kept.\n"
         )

@@ -295,6 +295,97 @@ def test_scratch_stage_auxiliary_regression() -> None:
     assert not np.array_equal(moved, np.asarray(params.layers[0][0].conv1.weight))
 
 
+def test_heatmap_loss_against_a_loop() -> None:
+    """``heatmap_loss`` against its definition computed cell by cell in numpy: a normalised
+    Gaussian target per keypoint, the cross-entropy with the spatial softmax of its map, the
+    mean over visible keypoints inside the input; invisible and outside keypoints are left
+    out."""
+    rng = np.random.default_rng(3)
+    b, h, w, k, stride, sigma = 2, 5, 4, 3, 8.0, 1.3
+    maps = rng.normal(size=(b, h, w, k))
+    kp = np.concatenate([rng.uniform(0, [w * stride, h * stride], (b, k, 2)),
+                         np.ones((b, k, 1))], -1)  # fmt: skip
+    kp[0, 1, 2] = 0.0  # not visible
+    kp[1, 2, 0] = w * stride + 3.0  # outside the input
+    total, n = 0.0, 0
+    for i in range(b):
+        for j in range(k):
+            x, y, v = kp[i, j]
+            if v <= 0 or not (0 <= x < w * stride and 0 <= y < h * stride):
+                continue
+            t = np.zeros((h, w))
+            for r in range(h):
+                for c in range(w):
+                    d2 = ((c + 0.5) * stride - x) ** 2 + ((r + 0.5) * stride - y) ** 2
+                    t[r, c] = np.exp(-d2 / (2 * (sigma * stride) ** 2))
+            t /= t.sum()
+            z = maps[i, :, :, j]
+            logp = z - np.log(np.exp(z - z.max()).sum()) - z.max()
+            total += -(t * logp).sum()
+            n += 1
+    assert n == b * k - 2
+    got = gender.heatmap_loss(jnp.asarray(maps, jnp.float32), jnp.asarray(kp, jnp.float32),
+                              stride, sigma)  # fmt: skip
+    np.testing.assert_allclose(got, total / n, rtol=1e-5)
+    none = kp.copy()
+    none[..., 2] = 0.0
+    assert float(gender.heatmap_loss(jnp.asarray(maps), jnp.asarray(none), stride)) == 0.0
+
+
+def test_mirrored_keypoints_follow_the_flipped_image() -> None:
+    """A keypoint on a pixel's centre lands on the same pixel's centre after the image is
+    flipped left-right (and left and right keypoints swap places); mirroring twice is the
+    identity."""
+    img = np.zeros((6, 10, 3), np.uint8)
+    img[2, 3], img[4, 8] = 255, 128
+    kp = np.array([[3.5, 2.5, 1.0], [8.5, 4.5, 1.0], [5.0, 1.0, 0.0]])
+    m = gender.mirror_keypoints(kp, 10, np.array([1, 0, 2]))
+    flipped = img[:, ::-1]
+    for j, value in ((1, 255), (0, 128)):  # keypoint 1 is now the mirror of keypoint 0, ...
+        x, y = m[j, :2]
+        assert flipped[int(y), int(x), 0] == value
+        assert x % 1 == 0.5 and y % 1 == 0.5
+    np.testing.assert_array_equal(m[2], [5.0, 1.0, 0.0])
+    np.testing.assert_allclose(gender.mirror_keypoints(m, 10, np.array([1, 0, 2])), kp)
+
+
+def test_scratch_stage_heatmap_term() -> None:
+    """With keypoints, the scratch objective adds ``heatmap_weight`` × the mean
+    ``heatmap_loss`` of the 1×1-convolution maps of the chosen stages; a short run with
+    flipped crops trains and moves the backbone."""
+    from jsmplx.gender._network import _backbone_stages, init_head
+    from jsmplx.gender._train import _aux_loss
+
+    x, y = _toy(4, np.random.default_rng(8))
+    xs, ys = gender.preprocess(x), jnp.asarray(y, jnp.int32)
+    params = gender.init(jax.random.PRNGKey(3), 2)
+    head = gender.replace_head(params, jax.random.PRNGKey(4), num_classes=0).fc
+    heads = tuple(init_head(jax.random.PRNGKey(5 + s), 2 * 2**s, 3) for s in (1, 2))
+    size = x.shape[1]
+    kp = jnp.asarray(np.concatenate([np.random.default_rng(9).uniform(0, size, (4, 3, 2)),
+                                     np.ones((4, 3, 1))], -1), jnp.float32)  # fmt: skip
+    wd, aw, hw = jnp.asarray(1e-3), jnp.asarray(0.0), jnp.asarray(0.6)
+    ref = gender.classifier_loss(params, xs, ys, 1e-3)[0]
+    maps = _backbone_stages(params, xs, True)[1]
+    hm = [gender.heatmap_loss(heads[i](maps[st]), kp, size / maps[st].shape[1], 1.0)
+          for i, st in enumerate((1, 2))]  # fmt: skip
+    got = _aux_loss((params, head, heads), xs, ys, jnp.zeros((4, 0)), wd, aw, kp, hw, (1, 2))[0]
+    np.testing.assert_allclose(got, ref + 0.6 * (hm[0] + hm[1]) / 2, rtol=1e-6)
+    cfg = gender.TrainConfig(width=2, epochs_per_lr=1, head_lrs=(1e-2,), full_lrs=(),
+                             scratch_epochs=1, scratch_lr=1e-2, batch_size=4,
+                             val_fraction=0.25)  # fmt: skip
+    x8, y8 = _toy(8, np.random.default_rng(6))
+    k8 = np.concatenate([np.random.default_rng(2).uniform(0, size, (8, 3, 2)),
+                         np.ones((8, 3, 1))], -1)  # fmt: skip
+    with pytest.raises(ValueError, match="keypoint_mirror"):
+        gender.train(x8, y8, cfg, init_params=params, aux_keypoints=k8)
+    res = gender.train(x8, y8, cfg, init_params=params, aux_keypoints=k8,
+                       keypoint_mirror=[0, 2, 1])  # fmt: skip
+    assert [h["stage"] for h in res.history] == ["scratch", "head"]
+    moved = np.asarray(res.last_params.layers[0][0].conv1.weight)
+    assert not np.array_equal(moved, np.asarray(params.layers[0][0].conv1.weight))
+
+
 @pytest.fixture(scope="module")
 def labelled_folder(tmp_path_factory) -> pathlib.Path:
     """Two frames of the male body, one of the female, in the data-folder layout, rendered as

@@ -44,7 +44,9 @@ from ._train import TrainConfig as TrainConfig
 from ._train import TrainResult as TrainResult
 from ._train import classifier_loss as classifier_loss
 from ._train import evaluate as evaluate
+from ._train import heatmap_loss as heatmap_loss
 from ._train import load_crop_folder as load_crop_folder
+from ._train import mirror_keypoints as mirror_keypoints
 from ._train import train as train
 
 __all__ = [
@@ -54,5 +56,5 @@ __all__ = [
     "to_state_dict", "CLASSES", "INPUT_SIZE", "BasicBlock", "Conv2d", "ResNetParams",
     "features", "init", "logits", "logits_train", "preprocess", "probabilities",
     "render_crops", "render_frames", "TrainConfig", "TrainResult", "classifier_loss",
-    "evaluate", "load_crop_folder", "train",
+    "evaluate", "heatmap_loss", "load_crop_folder", "mirror_keypoints", "train",
 ]  # fmt: skip

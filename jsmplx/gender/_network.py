@@ -126,20 +126,30 @@ def _block(blk: BasicBlock, x: Array, train: bool) -> tuple[Array, BasicBlock]:
     return jax.nn.relu(h + short), new
 
 
-def _backbone(
+def _backbone_stages(
     params: ResNetParams, x: Float[Array, "b h w 3"], train: bool
-) -> tuple[Float[Array, "b f"], ResNetParams]:
+) -> tuple[Float[Array, "b f"], tuple[Array, ...], ResNetParams]:
+    """Pooled features, the output map of each of the four residual stages (strides 4, 8,
+    16, 32) and the parameters with updated batch-norm running statistics."""
     h, bn1 = _norm(params.bn1, params.conv1(x), train)
     h = _max_pool(jax.nn.relu(h))
-    layers = []
+    layers, maps = [], []
     for stage in params.layers:
         blocks = []
         for blk in stage:
             h, nb = _block(blk, h, train)
             blocks.append(nb)
         layers.append(tuple(blocks))
+        maps.append(h)
     pooled = jnp.mean(h, axis=(1, 2))
     new = ResNetParams(params.conv1, bn1, tuple(layers), params.fc)
+    return pooled, tuple(maps), new
+
+
+def _backbone(
+    params: ResNetParams, x: Float[Array, "b h w 3"], train: bool
+) -> tuple[Float[Array, "b f"], ResNetParams]:
+    pooled, _, new = _backbone_stages(params, x, train)
     return pooled, new
 
 

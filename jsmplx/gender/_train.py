@@ -9,8 +9,13 @@ network without them (the shipped demo, trained on rendered bodies only) may fir
 whole network from scratch for ``scratch_epochs`` at ``scratch_lr`` (cosine-decayed over the
 stage's epochs) — an addition to §9.2, off by default. That stage may also regress auxiliary
 targets per crop (``aux_targets``, e.g. measurements of the body in the crop) through a
-throw-away linear head, weighted by ``aux_weight``: denser supervision than the one label bit,
-standing in for what ImageNet pre-training gives the §9.2 backbone. A fraction of the crops
+throw-away linear head, weighted by ``aux_weight``, and, given keypoints in the crops
+(``aux_keypoints``), one heatmap per keypoint predicted from the maps of the residual stages
+``heatmap_stages`` by throw-away 1×1 convolutions: the cross-entropy between the spatial
+softmax of each map and a Gaussian of ``heatmap_sigma`` cells around the keypoint, weighted by
+``heatmap_weight`` (the dense keypoint supervision of the heatmap pose estimators, e.g. Newell
+et al. 2016, Xiao et al. 2018). Both are denser supervision than the one label bit, standing in
+for what ImageNet pre-training gives the §9.2 backbone. A fraction of the crops
 is held out; the snapshot with the best held-out loss is kept.
 """
 
@@ -36,7 +41,7 @@ from ._network import (
     CLASSES,
     INPUT_SIZE,
     ResNetParams,
-    _backbone,
+    _backbone_stages,
     features,
     init,
     init_head,
@@ -46,7 +51,7 @@ from ._network import (
 from ._network import preprocess as _preprocess
 
 __all__ = ["TrainConfig", "TrainResult", "train", "classifier_loss", "load_crop_folder",
-           "evaluate"]  # fmt: skip
+           "evaluate", "heatmap_loss", "mirror_keypoints"]  # fmt: skip
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp")
 
@@ -62,6 +67,9 @@ class TrainConfig:
     scratch_lr: float = 1e-3
     scratch_epochs: int = 0
     aux_weight: float = 1.0  # weight of the auxiliary regression in the scratch stage
+    heatmap_weight: float = 1.0  # weight of the keypoint heatmaps in the scratch stage
+    heatmap_stages: tuple[int, ...] = (1, 2)  # residual stages (0..3: strides 4..32) supervised
+    heatmap_sigma: float = 1.0  # Gaussian of the heatmap targets, in cells of the stage's map
     batch_size: int = 32
     weight_decay: float = 1e-4  # λ of the L2 term
     val_fraction: float = 0.1
@@ -182,42 +190,95 @@ def _head_step(
     return eqx.apply_updates(fc, jax.tree_util.tree_map(lambda a: -lr * a, u)), s, loss
 
 
+def heatmap_loss(
+    maps: Float[Array, "b h w k"],
+    keypoints: Float[Array, "b k 3"],
+    stride: float,
+    sigma: float = 1.0,
+) -> Array:
+    """Mean keypoint-heatmap cross-entropy of a batch: for every keypoint ``(x, y, visible)``
+    (input pixels) with ``visible > 0`` inside the ``h·stride × w·stride`` input, the
+    cross-entropy between the spatial softmax of its map and a normalised Gaussian of
+    ``sigma`` cells centred on it (cell ``(i, j)`` at input pixel ``((j + ½)·stride,
+    (i + ½)·stride)``); 0 when no keypoint is visible."""
+    b, h, w, k = maps.shape
+    x, y, vis = keypoints[..., 0], keypoints[..., 1], keypoints[..., 2]
+    ok = (vis > 0) & (x >= 0) & (y >= 0) & (x < w * stride) & (y < h * stride)
+    s = sigma * stride
+    gx = jnp.exp(-0.5 * jnp.square(((jnp.arange(w) + 0.5) * stride - x[..., None]) / s))
+    gy = jnp.exp(-0.5 * jnp.square(((jnp.arange(h) + 0.5) * stride - y[..., None]) / s))
+    t = (gy[..., :, None] * gx[..., None, :]).reshape(b, k, h * w)
+    t = t / jnp.maximum(jnp.sum(t, -1, keepdims=True), 1e-12)
+    logp = jax.nn.log_softmax(jnp.moveaxis(maps, -1, 1).reshape(b, k, h * w), axis=-1)
+    ce = -jnp.sum(t * logp, -1)
+    return jnp.sum(jnp.where(ok, ce, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+
+
+def mirror_keypoints(keypoints: np.ndarray, width: int, mirror: np.ndarray) -> np.ndarray:
+    """Keypoints ``(..., J, 3)`` (pixel coordinates, pixel ``i`` spanning ``[i, i + 1)``) of
+    an image ``width`` pixels wide, as they are on its horizontal mirror image: ``x → width −
+    x``, and keypoint ``j`` becomes ``mirror[j]`` (left and right swap)."""
+    m = np.array(np.asarray(keypoints)[..., np.asarray(mirror), :], dtype=np.float32)
+    m[..., 0] = width - m[..., 0]
+    return m
+
+
 def _aux_loss(
-    model: tuple[ResNetParams, Linear],
+    model: tuple[Any, ...],
     images: Array,
     labels: Array,
     targets: Array,
     weight_decay: Array,
     aux_weight: Array,
+    keypoints: Array | None = None,
+    heatmap_weight: Array | float = 0.0,
+    heatmap_stages: tuple[int, ...] = (),
+    heatmap_sigma: float = 1.0,
 ) -> tuple[Array, ResNetParams]:
     """Scratch-stage objective: the §9.2 loss plus ``aux_weight`` × the mean squared error of
-    the auxiliary head over the finite entries of ``targets``."""
-    params, head = model
-    pooled, updated = _backbone(params, images, train=True)
+    the auxiliary head over the finite entries of ``targets``, plus ``heatmap_weight`` × the
+    mean :func:`heatmap_loss` over ``heatmap_stages`` (``model = (params, head, heatmap
+    heads)``, one 1×1 convolution per stage, with ``keypoints``)."""
+    params, head = model[0], model[1]
+    pooled, maps, updated = _backbone_stages(params, images, train=True)
     ok = jnp.isfinite(targets)
     err = jnp.where(ok, head(pooled) - jnp.where(ok, targets, 0.0), 0.0)
     mse = jnp.sum(err**2) / jnp.maximum(jnp.sum(ok), 1)
     ce = _ce(params.fc(pooled), labels)
-    return ce + aux_weight * mse + 0.5 * weight_decay * _l2(params), updated
+    total = ce + aux_weight * mse + 0.5 * weight_decay * _l2(params)
+    if keypoints is not None and heatmap_stages:
+        hm = [
+            heatmap_loss(model[2][i](maps[st]), keypoints, images.shape[1] / maps[st].shape[1],
+                         heatmap_sigma)
+            for i, st in enumerate(heatmap_stages)
+        ]  # fmt: skip
+        total = total + heatmap_weight * sum(hm) / len(hm)
+    return total, updated
 
 
 @eqx.filter_jit
 def _aux_step(
-    m: tuple[ResNetParams, Linear],
+    m: tuple[Any, ...],
     s: Any,
     x: Array,
     y: Array,
     t: Array,
+    kp: Array | None,
     lr: Array,
     wd: Array,
     aw: Array,
-) -> tuple[tuple[ResNetParams, Linear], Any, Array]:
-    """One Adam step of the whole network and the auxiliary head (train-mode batch norm)."""
-    (loss, upd), g = eqx.filter_value_and_grad(_aux_loss, has_aux=True)(m, x, y, t, wd, aw)
+    hw: Array,
+    stages: tuple[int, ...],
+    sigma: float,
+) -> tuple[tuple[Any, ...], Any, Array]:
+    """One Adam step of the whole network and the auxiliary heads (train-mode batch norm)."""
+    (loss, upd), g = eqx.filter_value_and_grad(_aux_loss, has_aux=True)(
+        m, x, y, t, wd, aw, kp, hw, stages, sigma
+    )
     u, s = _ADAM.update(g, s, eqx.filter(m, eqx.is_inexact_array))
     u = jax.tree_util.tree_map(lambda a: -lr * a, u)
-    p, head = eqx.apply_updates(m, u)
-    return (_keep_running(p, upd), head), s, loss
+    new = eqx.apply_updates(m, u)
+    return (_keep_running(new[0], upd), *new[1:]), s, loss
 
 
 _features = eqx.filter_jit(features)
@@ -238,6 +299,8 @@ def train(
     *,
     init_params: ResNetParams | None = None,
     aux_targets: np.ndarray | None = None,
+    aux_keypoints: np.ndarray | None = None,
+    keypoint_mirror: Any = None,
     out: str | os.PathLike[str] | None = None,
     progress: bool = False,
     log: Callable[[str], None] | None = None,
@@ -248,7 +311,10 @@ def train(
     ``init_params`` (e.g. :func:`jsmplx.gender.load_imagenet`) start the training; otherwise a
     random ResNet-18 of ``config.width``. ``aux_targets`` ``(N, K)`` (NaN where unknown) are
     regressed in the scratch stage only; with ``config.flip`` they must not change under a
-    horizontal flip of the crop. Each epoch ends with an eval-mode pass over the held-out
+    horizontal flip of the crop. ``aux_keypoints`` ``(N, J, 3)`` (crop pixels ``x, y`` and a
+    visibility, 0 where unknown) are the heatmap targets of the scratch stage; under a flip, x
+    becomes ``width − x`` and keypoint ``j`` takes the place of ``keypoint_mirror[j]`` (required
+    with ``config.flip``). Each epoch ends with an eval-mode pass over the held-out
     crops; the best snapshot is returned (and saved to ``out`` as it improves). Runs eagerly, one
     jitted step per batch.
     """
@@ -268,17 +334,41 @@ def train(
     x_val, y_val = images[val_i], labels[val_i]
     if aux_targets is not None:
         aux_targets = np.asarray(aux_targets, np.float32).reshape(len(images), -1)
+    if aux_keypoints is not None:
+        aux_keypoints = np.asarray(aux_keypoints, np.float32)
+        if aux_keypoints.ndim != 3 or aux_keypoints.shape[::2] != (len(images), 3):
+            raise ValueError(f"aux_keypoints must be (N, J, 3) for N = {len(images)} crops, got "
+                             f"{aux_keypoints.shape}")  # fmt: skip
+        if config.flip:
+            if keypoint_mirror is None:
+                raise ValueError("aux_keypoints with config.flip need keypoint_mirror")
+            keypoint_mirror = np.asarray(keypoint_mirror, np.int64)
+            if sorted(keypoint_mirror.tolist()) != list(range(aux_keypoints.shape[1])):
+                raise ValueError("keypoint_mirror must be a permutation of the keypoints")
     key = jax.random.PRNGKey(config.seed)
     params = init_params if init_params is not None else init(key, config.width)
     bs = min(config.batch_size, len(tr_i))
     wd = config.weight_decay
 
+    flips: list[np.ndarray] = []  # the flips of the last batch, for its keypoints
+
     def batch(idx: np.ndarray) -> tuple[Array, Array]:
         x = images[tr_i[idx]]
+        f = np.zeros(len(idx), bool)
         if config.flip:
             f = rng.random(len(idx)) < 0.5
             x = np.where(f[:, None, None, None], x[:, :, ::-1], x)
+        flips[:] = [f]
         return _preprocess(x), jnp.asarray(labels[tr_i[idx]], jnp.int32)
+
+    def batch_keypoints(idx: np.ndarray) -> Array | None:
+        if aux_keypoints is None:
+            return None
+        k = aux_keypoints[tr_i[idx]]
+        f = flips[0]
+        if f.any():
+            k = np.where(f[:, None, None], mirror_keypoints(k, images.shape[2], keypoint_mirror), k)
+        return jnp.asarray(k)
 
     history: list[dict[str, Any]] = []
     best: list[Any] = [math.inf, 0.0, params]
@@ -323,10 +413,16 @@ def train(
 
     def scratch_stage() -> None:
         nonlocal params
-        assert aux_targets is not None
-        head = init_head(jax.random.fold_in(key, 1), params.fc.weight.shape[1],
-                         aux_targets.shape[1])  # fmt: skip
-        model = (params, head)
+        n_aux = 0 if aux_targets is None else aux_targets.shape[1]
+        head = init_head(jax.random.fold_in(key, 1), params.fc.weight.shape[1], n_aux)
+        stages = tuple(config.heatmap_stages) if aux_keypoints is not None else ()
+        hm_heads = tuple(
+            init_head(jax.random.fold_in(key, 2 + st), params.width * 2**st,
+                      aux_keypoints.shape[1])  # fmt: skip
+            for st in stages
+            if aux_keypoints is not None
+        )
+        model: tuple[Any, ...] = (params, head, hm_heads)
         state = _ADAM.init(eqx.filter(model, eqx.is_inexact_array))
         epochs = config.scratch_epochs
         for e in range(epochs):
@@ -335,14 +431,18 @@ def train(
             order = _batches(rng, len(tr_i), bs)
             for idx in order:
                 x, y = batch(idx)
-                t = jnp.asarray(aux_targets[tr_i[idx]])
-                model, state, loss = _aux_step(model, state, x, y, t, num(lr), num(wd),
-                                               num(config.aux_weight))  # fmt: skip
+                t = (jnp.asarray(aux_targets[tr_i[idx]]) if aux_targets is not None
+                     else jnp.zeros((len(idx), 0)))  # fmt: skip
+                kp = batch_keypoints(idx)
+                model, state, loss = _aux_step(
+                    model, state, x, y, t, kp, num(lr), num(wd), num(config.aux_weight),
+                    num(config.heatmap_weight), stages, float(config.heatmap_sigma),
+                )
                 tot += float(loss)
             params = model[0]
             end_epoch("scratch", lr, tot / len(order))
 
-    if config.scratch_epochs and aux_targets is not None:
+    if config.scratch_epochs and (aux_targets is not None or aux_keypoints is not None):
         scratch_stage()
     elif config.scratch_epochs:
         n = config.scratch_epochs
