@@ -502,3 +502,22 @@ def test_fit_uses_the_labelled_gender(labelled_folder, tmp_path) -> None:
         side = np.asarray(Image.open(out / "images" / stem / "000" / "side.png"), float)
         body = side[(side < 250).any(-1)]
         assert tint[label](body.mean(0))
+
+
+def test_shipped_demo_classifier_on_fresh_renders() -> None:
+    """The shipped demo classifier as ``jsmplx gender`` uses it (threshold 0.9) on crops of 40
+    renders per gender from a seed used neither in its training nor in its benchmarks'
+    held-out sets: the issue's target of ≥ 95 % accuracy among the accepted crops, and an
+    acceptance near the measured one (62 crops pass §9.1; measured: 69.4 % accepted, all of
+    them right; benchmarks/RESULTS.md reports 96.9-97.0 % among 77.7-80.7 % on 512 / 521)."""
+    xs, ys = [], []
+    for label, g in enumerate(gender.CLASSES):
+        crops, _ = gender.render_crops(40, g, seed=300_007 + 7919 * label)
+        xs.append(crops)
+        ys.append(np.full(len(crops), label))
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    p = np.asarray(gender.classify_crops(gender.load_demo(), x))
+    pred, ok = p.argmax(1), p.max(1) >= gender.THRESHOLD
+    assert len(y) == 62
+    assert ok.mean() >= 0.65
+    assert (pred[ok] == y[ok]).mean() >= 0.95
