@@ -350,25 +350,21 @@ def train(
     bs = min(config.batch_size, len(tr_i))
     wd = config.weight_decay
 
-    flips: list[np.ndarray] = []  # the flips of the last batch, for its keypoints
-
-    def batch(idx: np.ndarray) -> tuple[Array, Array]:
+    def batch(idx: np.ndarray) -> tuple[Array, Array, Array | None]:
+        """Crops (randomly flipped), labels and, with ``aux_keypoints``, their keypoints."""
         x = images[tr_i[idx]]
         f = np.zeros(len(idx), bool)
         if config.flip:
             f = rng.random(len(idx)) < 0.5
             x = np.where(f[:, None, None, None], x[:, :, ::-1], x)
-        flips[:] = [f]
-        return _preprocess(x), jnp.asarray(labels[tr_i[idx]], jnp.int32)
-
-    def batch_keypoints(idx: np.ndarray) -> Array | None:
-        if aux_keypoints is None:
-            return None
-        k = aux_keypoints[tr_i[idx]]
-        f = flips[0]
-        if f.any():
-            k = np.where(f[:, None, None], mirror_keypoints(k, images.shape[2], keypoint_mirror), k)
-        return jnp.asarray(k)
+        kp = None
+        if aux_keypoints is not None:
+            kp = aux_keypoints[tr_i[idx]]
+            if f.any():
+                m = mirror_keypoints(kp, images.shape[2], keypoint_mirror)
+                kp = np.where(f[:, None, None], m, kp)
+            kp = jnp.asarray(kp)
+        return _preprocess(x), jnp.asarray(labels[tr_i[idx]], jnp.int32), kp
 
     history: list[dict[str, Any]] = []
     best: list[Any] = [math.inf, 0.0, params]
@@ -406,7 +402,7 @@ def train(
             tot = 0.0
             order = _batches(rng, len(tr_i), bs)
             for idx in order:
-                x, y = batch(idx)
+                x, y, _ = batch(idx)
                 params, state, loss = _full_step(params, state, x, y, num(lr), num(wd))
                 tot += float(loss)
             end_epoch(stage, lr, tot / len(order))
@@ -430,10 +426,9 @@ def train(
             tot = 0.0
             order = _batches(rng, len(tr_i), bs)
             for idx in order:
-                x, y = batch(idx)
+                x, y, kp = batch(idx)
                 t = (jnp.asarray(aux_targets[tr_i[idx]]) if aux_targets is not None
                      else jnp.zeros((len(idx), 0)))  # fmt: skip
-                kp = batch_keypoints(idx)
                 model, state, loss = _aux_step(
                     model, state, x, y, t, kp, num(lr), num(wd), num(config.aux_weight),
                     num(config.heatmap_weight), stages, float(config.heatmap_sigma),
