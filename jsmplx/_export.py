@@ -13,8 +13,9 @@ settings that change a traced program (x64, default matmul precision), the backe
 of :mod:`jsmplx._backend` (collision batching, which ``JSMPLX_COLLISION_BATCHING`` can
 override), the fit options, the tree structure of the inputs with their static fields (model
 counts, collision capacities, prior kind, …) and the shapes and dtypes of the array inputs.
-Array values are inputs of the program, not part of it. Any failure to export, write, read or
-call falls back to the traced program; a file that cannot be read is replaced.
+Array values are inputs of the program, not part of it. A failure to export, write or read falls
+back to the traced program (a file that cannot be read is replaced); an error of the fit
+itself is raised.
 """
 
 from __future__ import annotations
@@ -83,74 +84,81 @@ def call_fit_program(
     problem: Any, schedule: Any, data: Any, hyp: Any, opts: Any, devices: Sequence[Any]
 ) -> Any:
     """:func:`jsmplx._fit.fit_persons` of one chunk per device (``shard_map`` over the devices
-    when there are several), through a serialised program when :func:`cache_dir` is set:
-    loaded from the folder when present, else exported, written atomically, then called. The
-    result is the same :class:`jsmplx._fit.FitResult` (the same compiled computation)."""
+    when there are several, :func:`jsmplx._fit._over_devices`), through a serialised program
+    when :func:`cache_dir` is set: loaded from the folder when present, else exported, written
+    atomically, then called. The result is the same :class:`jsmplx._fit.FitResult` (the same
+    compiled computation). Only a failure to build, export, write or read the program falls
+    back to the traced one; an error of the fit itself (out of memory, for example) is raised,
+    not run a second time."""
     from ._fit import _fit_persons_sharded, fit_persons
 
-    def traced() -> Any:
-        if len(devices) > 1:
-            mesh = Mesh(np.asarray(devices), ("batch",))
-            d = jax.device_put(data, NamedSharding(mesh, PartitionSpec("batch")))
-            return _fit_persons_sharded(problem, schedule, d, hyp, opts, mesh)
-        return fit_persons(problem, schedule, data, hyp, opts)
+    mesh = Mesh(np.asarray(devices), ("batch",)) if len(devices) > 1 else None
+    if mesh is not None:
+        data = jax.device_put(data, NamedSharding(mesh, PartitionSpec("batch")))
+    if _DIR is not None:
+        try:
+            exp, args = _program(problem, schedule, data, hyp, opts, devices, mesh)
+        except Exception:  # noqa: BLE001 - serialisation is an optimisation: trace instead
+            exp = None
+        if exp is not None:
+            return _result_from_tree(exp.call(*args))
+    if mesh is not None:
+        return _fit_persons_sharded(problem, schedule, data, hyp, opts, mesh)
+    return fit_persons(problem, schedule, data, hyp, opts)
 
-    if _DIR is None:
-        return traced()
-    try:
-        shared, static = eqx.partition((problem, schedule, hyp), eqx.is_array)
-        s_leaves, s_tree = jax.tree_util.tree_flatten(shared)
-        d_leaves, d_tree = jax.tree_util.tree_flatten(data)
-        n_s = len(s_leaves)
-        s_static, s_static_tree = jax.tree_util.tree_flatten(static)
-        dev = devices[0]
-        h = hashlib.sha256()
-        for part in (
-            source_digest(), jax.__version__, jaxlib.__version__, dev.platform,
-            jax.config.jax_enable_x64, jax.config.jax_default_matmul_precision,
-            repr(_backend.backend_choices()),
-            getattr(dev, "device_kind", ""), len(devices), repr(opts), repr(s_tree),
-            repr(s_static_tree), repr(s_static), repr(d_tree),
-            [(tuple(np.shape(x)), str(x.dtype)) for x in s_leaves + d_leaves],
-        ):  # fmt: skip
-            h.update(repr(part).encode())
-            h.update(b"\0")
-        digest = h.hexdigest()
-        path = _DIR / f"fit-{digest[:32]}.jaxexport"
 
-        def body(*leaves: Any) -> dict[str, Any]:
-            pr, sc, hy = eqx.combine(jax.tree_util.tree_unflatten(s_tree, leaves[:n_s]), static)
-            d = jax.tree_util.tree_unflatten(d_tree, leaves[n_s:])
-            return _result_tree(fit_persons(pr, sc, d, hy, opts))
+def _program(
+    problem: Any, schedule: Any, data: Any, hyp: Any, opts: Any, devices: Sequence[Any],
+    mesh: Mesh | None,
+) -> tuple[Any, tuple[list[Any], list[Any]]]:  # fmt: skip
+    """The exported fit program of this call shape (from this process, the folder, or a new
+    export written there) and its flat arguments ``(shared leaves, data leaves)``."""
+    from ._fit import _over_devices, fit_persons
 
-        if len(devices) > 1:
-            mesh = Mesh(np.asarray(devices), ("batch",))
-            rep = NamedSharding(mesh, PartitionSpec())
-            dyn = NamedSharding(mesh, PartitionSpec("batch"))
-            specs = (PartitionSpec(),) * n_s + (PartitionSpec("batch"),) * len(d_leaves)
-            fn = jax.shard_map(body, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"),
-                               check_vma=False)  # fmt: skip
-            shardings = [rep] * n_s + [dyn] * len(d_leaves)
-        else:
-            fn, shardings = body, [None] * (n_s + len(d_leaves))
-        args = [x if s is None else jax.device_put(x, s)
-                for x, s in zip(s_leaves + d_leaves, shardings, strict=True)]  # fmt: skip
-        exp = _LOADED.get(digest)
-        if exp is None and path.is_file():
-            try:
-                exp = jax.export.deserialize(bytearray(path.read_bytes()))
-            except Exception:  # noqa: BLE001 - unreadable (truncated, other version): redo
-                exp = None
-        if exp is None:
-            jitted = jax.jit(fn) if len(devices) == 1 else jax.jit(fn, in_shardings=shardings)
-            specs_in = [jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=s)
-                        for x, s in zip(args, shardings, strict=True)]  # fmt: skip
-            exp = jax.export.export(jitted)(*specs_in)
-            _write_atomic(path, bytes(exp.serialize()))
-        _LOADED[digest] = exp
-        return _result_from_tree(exp.call(*args))
-    except Exception:  # noqa: BLE001 - serialisation is an optimisation: trace instead
-        return traced()
+    shared, static = eqx.partition((problem, schedule, hyp), eqx.is_array)
+    s_leaves, s_tree = jax.tree_util.tree_flatten(shared)
+    d_leaves, d_tree = jax.tree_util.tree_flatten(data)
+    s_static, s_static_tree = jax.tree_util.tree_flatten(static)
+    dev = devices[0]
+    h = hashlib.sha256()
+    for part in (
+        source_digest(), jax.__version__, jaxlib.__version__, dev.platform,
+        jax.config.jax_enable_x64, jax.config.jax_default_matmul_precision,
+        repr(_backend.backend_choices()),
+        getattr(dev, "device_kind", ""), len(devices), repr(opts), repr(s_tree),
+        repr(s_static_tree), repr(s_static), repr(d_tree),
+        [(tuple(np.shape(x)), str(x.dtype)) for x in s_leaves + d_leaves],
+    ):  # fmt: skip
+        h.update(repr(part).encode())
+        h.update(b"\0")
+    digest = h.hexdigest()
+    path = _DIR / f"fit-{digest[:32]}.jaxexport"  # type: ignore[operator]
+
+    def body(s: list[Any], d: list[Any]) -> dict[str, Any]:
+        pr, sc, hy = eqx.combine(jax.tree_util.tree_unflatten(s_tree, s), static)
+        return _result_tree(fit_persons(pr, sc, jax.tree_util.tree_unflatten(d_tree, d), hy, opts))
+
+    if mesh is None:
+        fn, rep, dyn = body, None, None
+    else:
+        fn = _over_devices(body, mesh)
+        rep = NamedSharding(mesh, PartitionSpec())
+        dyn = NamedSharding(mesh, PartitionSpec("batch"))
+    args = ([x if rep is None else jax.device_put(x, rep) for x in s_leaves], d_leaves)
+    exp = _LOADED.get(digest)
+    if exp is None and path.is_file():
+        try:
+            exp = jax.export.deserialize(bytearray(path.read_bytes()))
+        except Exception:  # noqa: BLE001 - unreadable (truncated, other version): redo
+            exp = None
+    if exp is None:
+        jitted = jax.jit(fn) if mesh is None else jax.jit(fn, in_shardings=(rep, dyn))
+        specs = tuple([jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sh) for x in leaves]
+                      for leaves, sh in zip(args, (rep, dyn), strict=True))  # fmt: skip
+        exp = jax.export.export(jitted)(*specs)
+        _write_atomic(path, bytes(exp.serialize()))
+    _LOADED[digest] = exp
+    return exp, args
 
 
 def _write_atomic(path: pathlib.Path, blob: bytes) -> None:

@@ -17,7 +17,7 @@ result is bit-for-bit the same alone, padded or in any batch.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import equinox as eqx
@@ -713,15 +713,23 @@ def _fit_persons_sharded(
     cached program: every person still runs the one-chunk program. (Called eagerly, outside a
     ``jit``, the ``shard_map`` was traced and compiled again at every call: about 35 s a call
     on the 2-core CPU with two host devices.)"""
-    rep, dyn = PartitionSpec(), PartitionSpec("batch")
     shared, static = eqx.partition((problem, schedule, hyp), eqx.is_array)
 
     def local(shared: Any, d: FrameData) -> FitResult:
         pr, sc, hy = eqx.combine(shared, static)
         return fit_persons(pr, sc, d, hy, opts)
 
-    sharded = jax.shard_map(local, mesh=mesh, in_specs=(rep, dyn), out_specs=dyn, check_vma=False)
-    return sharded(shared, data)
+    return _over_devices(local, mesh)(shared, data)
+
+
+def _over_devices(local: Callable[[Any, Any], Any], mesh: Mesh) -> Callable[[Any, Any], Any]:
+    """``local(shared, data)`` as one ``shard_map`` over the 1-D mesh ``batch``: ``shared``
+    replicated on every device, ``data`` and the result split along their leading (person)
+    axis, one chunk per device. The one place where the fit's device layout is set: the
+    traced call (:func:`_fit_persons_sharded`) and the serialised one
+    (:func:`jsmplx._export.call_fit_program`) both use it."""
+    rep, dyn = PartitionSpec(), PartitionSpec("batch")
+    return jax.shard_map(local, mesh=mesh, in_specs=(rep, dyn), out_specs=dyn, check_vma=False)
 
 
 def fit(

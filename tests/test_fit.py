@@ -307,3 +307,45 @@ def test_serialised_fit_program_equals_the_traced_one(model, batch, tmp_path):
         for key in ("joints", "var_body", "loss", "hypothesis", "stage_steps"):
             np.testing.assert_array_equal(out[key], ref[key], err_msg=key)
     assert other["stage_steps"].max() <= 9
+
+
+def test_serialised_program_falls_back_only_for_its_own_failures(
+    model, batch, tmp_path, monkeypatch
+):
+    """A failure to export the program falls back to the traced one (same result as with no
+    export folder); an error raised by the fit itself, when the exported program runs, is
+    raised to the caller instead of being run a second time on the traced path."""
+    from jsmplx import _export
+
+    kw = dict(prior=BodyPrior(kind="l2"), options=OPTS)
+    sizes = np.tile([1000.0, 800.0], (2, 1))
+    ref = fit(model, batch[:2], sizes, **kw)
+
+    def no_export(*a, **k):
+        raise ValueError("export not supported here")
+
+    class Failing:
+        def call(self, *args):
+            raise RuntimeError("out of memory while running the fit")
+
+    traced_calls = []
+    real_fit_persons = jsmplx._fit.fit_persons
+    try:
+        _export.set_cache_dir(tmp_path)
+        _export._LOADED.clear()
+        with monkeypatch.context() as m:
+            m.setattr(jax.export, "export", no_export)
+            fallback = fit(model, batch[:2], sizes, **kw)
+        assert not list(tmp_path.glob("fit-*.jaxexport"))
+        with monkeypatch.context() as m:
+            m.setattr(_export, "_program", lambda *a: (Failing(), ([], [])))
+            m.setattr(jsmplx._fit, "fit_persons",
+                      lambda *a: traced_calls.append(1) or real_fit_persons(*a))  # fmt: skip
+            with pytest.raises(RuntimeError, match="out of memory"):
+                fit(model, batch[:2], sizes, **kw)
+    finally:
+        _export.set_cache_dir(None)
+        _export._LOADED.clear()
+    assert traced_calls == []
+    for key in ("joints", "var_body", "loss", "hypothesis"):
+        np.testing.assert_array_equal(fallback[key], ref[key], err_msg=key)
