@@ -15,10 +15,16 @@ frames, the ratio of the mean to the OpenPose path's and the median per-frame di
 Ablations: the surface hips not fitted (the problem of the OpenPose path, where hips have no
 weight), and a detector that puts the hips elsewhere on the surface than the fitter assumes
 (``lateral_hip_vertices`` 2 cm and 7 cm below the hip joint instead of 4 cm), and other
-weights of the surface hips (``--hip-weights``, on coco17).
+weights of the surface hips (``--hip-weights``, on coco17), and BODY_25 without its six foot
+points (big toes, small toes, heels: what COCO-17 and COCO-18 lack beside the neck and mid-hip).
+``--oracle K``: every one of the first K hypotheses of every frame fitted as its own row
+(:func:`jsmplx.fit_rows`, the format's problem) for the OpenPose path, BODY_25 without feet and
+coco17; reported are the row the search would pick (lowest final loss, no pruning) and the
+row closest to the ground truth (an oracle: what a perfect choice among the K starting points
+could reach).
 
     python -m benchmarks.formats [--quick] [--frames N] [--iters N] [--no-write] [--no-ablation]
-        [--hip-weights W1,W2,...]
+        [--hip-weights W1,W2,...] [--oracle K]
 """
 
 from __future__ import annotations
@@ -52,6 +58,74 @@ def detections(
     return np.where(inside[..., None], np.concatenate([uv, np.ones_like(uv[..., :1])], -1), 0.0)
 
 
+#: BODY_25 without its big toes, small toes and heels (ablation: what feet-less layouts miss);
+#: fitted with the problem of the OpenPose path
+FEETLESS = dataclasses.replace(keypoints.get_format("openpose25"), name="openpose25, no feet")
+
+
+def format_targets(
+    es: jsmplx.EvalSet, fmt: keypoints.KeypointFormat, hip_ids: tuple[int, int]
+) -> np.ndarray:
+    """SMPLify-X targets of ``fmt``'s exact detections on ``es``; the feet-less BODY_25 of the
+    ablation is the OpenPose BODY_25 layout with its six foot points at confidence 0."""
+    if fmt.name == "openpose25, no feet":
+        base = keypoints.get_format("openpose25")
+        det = detections(es, base, hip_ids)
+        det[:, list(FOOT_POINTS), 2] = 0.0
+        return keypoints.to_targets(det, base)
+    return keypoints.to_targets(detections(es, fmt, hip_ids), fmt)
+
+
+#: BODY_25 indices of the foot points: left big toe, left small toe, left heel, then the right
+FOOT_POINTS = (19, 20, 21, 22, 23, 24)
+
+
+def oracle_table(
+    model: jsmplx.SMPLXModel, prior: jsmplx.BodyPrior, es: jsmplx.EvalSet, opts: jsmplx.FitOptions,
+    k: int, hip_ids: tuple[int, int], base_mean: float,
+) -> str:  # fmt: skip
+    """Every one of the first ``k`` hypotheses of every frame of ``es`` as its own row
+    (:func:`jsmplx.fit_rows`) for the OpenPose path, BODY_25 without feet and coco17: the
+    body PA-MPJPE of the lowest-loss row (the search without pruning) and of the row nearest
+    the ground truth (oracle). Returns a markdown table."""
+    import jax
+
+    sched = jsmplx.default_schedule(jnp.float32)
+    n = len(es.targets_exact)
+    rep = lambda x: np.repeat(np.asarray(x), k, axis=0)  # noqa: E731
+    sets = [("OpenPose path", es.targets_exact, None),
+            ("openpose25 without feet", format_targets(es, FEETLESS, hip_ids), None),
+            ("coco17", format_targets(es, keypoints.get_format("coco17"), hip_ids), "coco17")]
+    lines = [f"Every one of the first {k} hypotheses of every frame as its own row "
+             "(`jsmplx.fit_rows`, same budget; mean pose as body start where the hypothesis "
+             "names none): body PA-MPJPE mean / median (mm) of the row with the lowest final "
+             "loss (what the search picks, no pruning) and of the row nearest the ground truth "
+             "(oracle: the best a perfect choice among these starting points could do).\n",
+             "| targets | lowest loss of K | / OpenPose path (default search) | oracle of K "
+             "| / OpenPose path (default search) |",
+             "|---|---|---:|---|---:|"]  # fmt: skip
+    for name, targets, fmt in sets:
+        problem = jsmplx.make_problem(model, prior)
+        if fmt is not None:
+            problem = keypoints.format_problem(problem, fmt)
+        hyp = jsmplx.make_hypotheses(problem, k)
+        data, _ = jsmplx.prepare_frames(rep(targets), rep(es.image_sizes), rep(es.focal_lengths),
+                                        np.float32)  # fmt: skip
+        res = jax.block_until_ready(jsmplx.fit_rows(
+            problem, sched, data, jnp.tile(hyp.orient, (n, 1)), opts.for_schedule(sched),
+            jnp.tile(hyp.body, (n, 1))))  # fmt: skip
+        err = (evaluate.pa_mpjpe(np.asarray(res.joints)[:, :22], rep(es.joints[:, :22]))
+               * 1000.0).reshape(n, k)  # fmt: skip
+        loss = np.asarray(res.loss).reshape(n, k)
+        picked = err[np.arange(n), np.argmin(np.where(np.isfinite(loss), loss, np.inf), 1)]
+        best = err.min(1)
+        lines.append(f"| {name} | {picked.mean():.1f} / {np.median(picked):.1f} | "
+                     f"{picked.mean() / base_mean:.3f} | {best.mean():.1f} / "
+                     f"{np.median(best):.1f} | {best.mean() / base_mean:.3f} |")  # fmt: skip
+        print(lines[-1], flush=True)
+    return "\n".join(lines) + "\n\n"
+
+
 def body_error_mm(res: dict, es: jsmplx.EvalSet) -> np.ndarray:
     """Per-frame body PA-MPJPE (22 body joints, similarity-aligned) in mm."""
     nb = 22
@@ -68,6 +142,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-ablation", action="store_true", help="skip the ablation rows")
     ap.add_argument("--hip-weights", type=lambda a: [float(x) for x in a.split(",")], default=[],
                     help="comma-separated surface-hip weights to try on coco17 (ablation rows)")
+    ap.add_argument("--oracle", type=int, default=0,
+                    help="also fit each of the first K hypotheses as its own row (0: off)")
     args = ap.parse_args(argv)
     n = args.frames or (4 if args.quick else 12)
     iters = args.iters or (10 if args.quick else 30)
@@ -95,13 +171,15 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"baseline: {rows[-1][2].mean():.1f} mm ({time.perf_counter() - t0:.0f} s)", flush=True)
     for name in FORMATS:
         fmt = keypoints.get_format(name)
-        det = detections(es, fmt, hip_ids)
-        rows.append((name, fmt.description, run(keypoints.to_targets(det, fmt), problem, name)))
+        rows.append((name, fmt.description, run(format_targets(es, fmt, hip_ids), problem, name)))
         print(f"{name}: {rows[-1][2].mean():.1f} mm", flush=True)
     coco = keypoints.get_format("coco17")
     ablations = [] if args.no_ablation else [
         (keypoints.get_format(name), "surface hips not fitted", hip_ids, problem)
         for name in ("openpose18", "coco17", "coco_wholebody133")
+    ] + [
+        (FEETLESS, "BODY_25 without its six foot points (the other points exact)", hip_ids,
+         problem)
     ] + [
         (coco, f"detector hips {d * 100:g} cm below the hip joint (fitter: 4 cm)",
          keypoints.lateral_hip_vertices(v_rest, j_rest, drop=d), None)
@@ -113,12 +191,13 @@ def main(argv: list[str] | None = None) -> dict:
         for w in args.hip_weights
     ]  # fmt: skip
     for fmt, what, det_ids, prob in ablations:
-        det = detections(es, fmt, det_ids)
-        targets = keypoints.to_targets(det, fmt)
+        targets = format_targets(es, fmt, det_ids)
         err = run(targets, problem, fmt.name) if prob is None else run(targets, prob)
         rows.append((f"{fmt.name}, ablation", what, err))
         print(f"{fmt.name} ({what}): {rows[-1][2].mean():.1f} mm", flush=True)
 
+    oracle = "" if not args.oracle else oracle_table(
+        model, prior, es, opts, args.oracle, hip_ids, base_mean=rows[0][2].mean())
     base = rows[0][2].mean()
     lines = ["| format | keypoints used | body PA-MPJPE mean (mm) | median (mm) | mean / OpenPose "
              "path | median of per-frame difference (mm) |",
@@ -142,7 +221,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"{opts.hypotheses} hypotheses, {opts.keep} kept after stage {opts.prune_after}. "
         "Per-frame errors vary a lot (depth "
         "ambiguities of single views), so the table also gives the median and the paired "
-        "per-frame difference to the OpenPose path.\n\n" + "\n".join(lines) + "\n\n"
+        "per-frame difference to the OpenPose path.\n\n" + "\n".join(lines) + "\n\n" + oracle +
         f"Wall time {wall:.0f} s; load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} "
         "(shared machine: times are upper bounds).\n"
     )  # fmt: skip
