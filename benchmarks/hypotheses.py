@@ -196,14 +196,16 @@ def _time_child(n: int, tb: int, d: Any) -> None:
 def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts: Any) -> str:
     """Every one of the first ``k`` hypotheses of every frame as its own row (``fit_rows``, no
     search, collision off); then, offline, the search of every (K, M, pruning stage): prune to
-    the M lowest losses after that stage, the lowest final loss wins. Rows are independent, so
+    the M lowest losses after that stage, the lowest final loss wins; two-level searches
+    ``M1 → M2`` keep the M1 lowest after stage 1, then the M2 lowest of those after stage 3.
+    Rows are independent, so
     this equals running each search (up to round-off). Returns a markdown table."""
     import jax
 
     problem = jsmplx.make_problem(model, prior)
     hyp = jsmplx.make_hypotheses(problem, k)
     sched = jsmplx.default_schedule(jnp.float32)
-    errs, losses = [], []
+    errs, losses, capped, steps = [], [], [], []
     for t, sizes, focal, gt in sets.values():
         p = len(t)
         rep = lambda x: np.repeat(np.asarray(x), k, axis=0)  # noqa: E731
@@ -215,6 +217,8 @@ def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts
             (evaluate.pa_mpjpe(np.asarray(res.joints)[:, :22], rep(gt)) * 1000).reshape(p, k)
         )
         losses.append(np.asarray(res.stage_losses).reshape(p, k, -1))
+        capped.append(np.asarray(res.stage_capped).reshape(p * k, -1))
+        steps.append(np.asarray(res.stage_steps).reshape(p * k, -1))
     lines = ["| K | kept M | pruned after | " + " | ".join(sets) + " |",
              "|---|---|---|" + "---|" * len(sets)]  # fmt: skip
     for kk in sorted({1, 4, 8, k}):
@@ -229,9 +233,25 @@ def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts
                 cells.append(f"{x.mean():.1f} / {np.median(x):.1f} / {x.max():.1f}")
             where = "–" if j is None else f"stage {j}"
             lines.append(f"| {kk} | {m} | {where} | " + " | ".join(cells) + " |")
+        for m1, m2 in [(m1, m2) for m1, m2 in ((4, 2), (3, 2), (4, 1)) if m1 < kk]:
+            cells = []
+            for e, sl in zip(errs, losses, strict=True):
+                sel1 = np.argsort(sl[:, :kk, 1], 1, kind="stable")[:, :m1]
+                sel = np.take_along_axis(sel1, np.argsort(np.take_along_axis(
+                    sl[:, :kk, 3], sel1, 1), 1, kind="stable")[:, :m2], 1)  # fmt: skip
+                win = np.take_along_axis(sel, np.argmin(np.take_along_axis(
+                    sl[:, :kk, -1], sel, 1), 1)[:, None], 1)[:, 0]  # fmt: skip
+                x = e[np.arange(len(e)), win]
+                cells.append(f"{x.mean():.1f} / {np.median(x):.1f} / {x.max():.1f}")
+            lines.append(f"| {kk} | {m1} → {m2} | stages 1, 3 | " + " | ".join(cells) + " |")
         print(lines[-1], flush=True)
     oracle = " | ".join(f"{e.min(1).mean():.1f}" for e in errs)
     lines.append(f"| {k}, best row by ground truth (oracle) | – | – | {oracle} |")
+    cap, it = np.concatenate(capped).mean(0), np.concatenate(steps).mean(0)
+    lines.append("")
+    lines.append("Share of rows whose stage ended on its cap (camera, stages 1–5): "
+                 + " ".join(f"{x:.2f}" for x in cap) + "; mean iterations per stage: "
+                 + " ".join(f"{x:.0f}" for x in it) + ".")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -175,7 +175,7 @@ def _add_fit_options(p: argparse.ArgumentParser, *, demo: bool) -> None:
         default=None,
         metavar="RTOL",
         help="a stage ends when its relative loss change over 5 iterations is below this "
-        "(default: 1e-5; --maxiters caps it)",
+        "(default: 1e-3; --maxiters caps it)",
     )
     g.add_argument(
         "--num-pca-comps",

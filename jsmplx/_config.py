@@ -105,7 +105,7 @@ class FitConfig:
     maxiters: int = 200
     collision_maxiters: int = 60
     # relative loss change over 5 iterations that ends a stage (floored at float resolution)
-    ftol: float = 1e-5
+    ftol: float = 1e-3
     gtol: float = 1e-9
     # Multi-hypothesis search (starting points per person, kept after the first stage).
     hypotheses: int = 8

@@ -100,7 +100,7 @@ class FitOptions:
     camera_iters: int = 100
     method: str = DEFAULT_METHOD
     history: int = 10
-    rtol: float = 1e-5
+    rtol: float = 1e-3
     window: int = 5
     flip_threshold: float = 25.0
     use_collision: bool = True
