@@ -58,6 +58,9 @@ def detections(
     return np.where(inside[..., None], np.concatenate([uv, np.ones_like(uv[..., :1])], -1), 0.0)
 
 
+#: BODY_25 indices of the foot points: left big toe, left small toe, left heel, then the right
+FOOT_POINTS = (19, 20, 21, 22, 23, 24)
+
 #: BODY_25 without its big toes, small toes and heels (ablation: what feet-less layouts miss);
 #: fitted with the problem of the OpenPose path
 FEETLESS = dataclasses.replace(keypoints.get_format("openpose25"), name="openpose25, no feet")
@@ -74,10 +77,6 @@ def format_targets(
         det[:, list(FOOT_POINTS), 2] = 0.0
         return keypoints.to_targets(det, base)
     return keypoints.to_targets(detections(es, fmt, hip_ids), fmt)
-
-
-#: BODY_25 indices of the foot points: left big toe, left small toe, left heel, then the right
-FOOT_POINTS = (19, 20, 21, 22, 23, 24)
 
 
 def oracle_table(

@@ -198,8 +198,9 @@ def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts
     search, collision off); then, offline, the search of every (K, M, pruning stage): prune to
     the M lowest losses after that stage, the lowest final loss wins; two-level searches
     ``M1 → M2`` keep the M1 lowest after stage 1, then the M2 lowest of those after stage 3.
-    Rows are independent, so
-    this equals running each search (up to round-off). Returns a markdown table."""
+    Rows are independent, so this equals running each search (up to round-off). Also reports
+    the share of rows that ended each stage on its cap and the mean iterations per stage.
+    Returns a markdown table."""
     import jax
 
     problem = jsmplx.make_problem(model, prior)
