@@ -102,3 +102,28 @@ def budget_text(opts: Any) -> str:
     coll = opts.max_iters if opts.collision_iters is None else opts.collision_iters
     return (f"{opts.max_iters} L-BFGS iterations per stage, {coll} in the collision stages, "
             f"{opts.camera_iters} in the camera stage")  # fmt: skip
+
+
+def fit_each_hypothesis(
+    problem: Any, targets: Any, sizes: Any, focal: Any, gt: Any, k: int, opts: Any
+) -> tuple[Any, Any]:
+    """Every one of the first ``k`` hypotheses of every person as its own row
+    (:func:`jsmplx.fit_rows`, the default schedule in float32, no search): the body PA-MPJPE
+    ``(P, k)`` in mm (22 body joints against ``gt``) and the row results, person-major."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jsmplx
+    from jsmplx import evaluate
+
+    hyp = jsmplx.make_hypotheses(problem, k)
+    sched = jsmplx.default_schedule(jnp.float32)
+    p = len(targets)
+    rep = lambda x: np.repeat(np.asarray(x), k, axis=0)  # noqa: E731
+    data, _ = jsmplx.prepare_frames(rep(targets), rep(sizes), rep(focal), np.float32)
+    res = jax.block_until_ready(jsmplx.fit_rows(
+        problem, sched, data, jnp.tile(hyp.orient, (p, 1)), opts.for_schedule(sched),
+        jnp.tile(hyp.body, (p, 1))))  # fmt: skip
+    err = evaluate.pa_mpjpe(np.asarray(res.joints)[:, :22], rep(np.asarray(gt)[:, :22])) * 1000.0
+    return err.reshape(p, k), res

@@ -39,7 +39,7 @@ import numpy as np
 import jsmplx
 from jsmplx import evaluate, keypoints, synthetic, vposer
 
-from ._common import append_results, budget_text, command_line, fit_options
+from ._common import append_results, budget_text, command_line, fit_each_hypothesis, fit_options
 
 FORMATS = ("openpose25", "openpose18", "coco17", "coco_wholebody133")
 
@@ -61,21 +61,19 @@ def detections(
 #: BODY_25 indices of the foot points: left big toe, left small toe, left heel, then the right
 FOOT_POINTS = (19, 20, 21, 22, 23, 24)
 
-#: BODY_25 without its big toes, small toes and heels (ablation: what feet-less layouts miss);
-#: fitted with the problem of the OpenPose path
-FEETLESS = dataclasses.replace(keypoints.get_format("openpose25"), name="openpose25, no feet")
+#: BODY_25 without its big toes, small toes and heels (ablation: what feet-less layouts miss):
+#: the same layout with the foot points unused; fitted with the problem of the OpenPose path
+FEETLESS = dataclasses.replace(
+    keypoints.get_format("openpose25"), name="openpose25, no feet",
+    slots=tuple(-1 if i in FOOT_POINTS else s
+                for i, s in enumerate(keypoints.get_format("openpose25").slots)),
+)  # fmt: skip
 
 
 def format_targets(
     es: jsmplx.EvalSet, fmt: keypoints.KeypointFormat, hip_ids: tuple[int, int]
 ) -> np.ndarray:
-    """SMPLify-X targets of ``fmt``'s exact detections on ``es``; the feet-less BODY_25 of the
-    ablation is the OpenPose BODY_25 layout with its six foot points at confidence 0."""
-    if fmt.name == "openpose25, no feet":
-        base = keypoints.get_format("openpose25")
-        det = detections(es, base, hip_ids)
-        det[:, list(FOOT_POINTS), 2] = 0.0
-        return keypoints.to_targets(det, base)
+    """SMPLify-X targets of ``fmt``'s exact detections on the frames of ``es``."""
     return keypoints.to_targets(detections(es, fmt, hip_ids), fmt)
 
 
@@ -87,11 +85,6 @@ def oracle_table(
     (:func:`jsmplx.fit_rows`) for the OpenPose path, BODY_25 without feet and coco17: the
     body PA-MPJPE of the lowest-loss row (the search without pruning) and of the row nearest
     the ground truth (oracle). Returns a markdown table."""
-    import jax
-
-    sched = jsmplx.default_schedule(jnp.float32)
-    n = len(es.targets_exact)
-    rep = lambda x: np.repeat(np.asarray(x), k, axis=0)  # noqa: E731
     sets = [("OpenPose path", es.targets_exact, None),
             ("openpose25 without feet", format_targets(es, FEETLESS, hip_ids), None),
             ("coco17", format_targets(es, keypoints.get_format("coco17"), hip_ids), "coco17")]
@@ -107,14 +100,9 @@ def oracle_table(
         problem = jsmplx.make_problem(model, prior)
         if fmt is not None:
             problem = keypoints.format_problem(problem, fmt)
-        hyp = jsmplx.make_hypotheses(problem, k)
-        data, _ = jsmplx.prepare_frames(rep(targets), rep(es.image_sizes), rep(es.focal_lengths),
-                                        np.float32)  # fmt: skip
-        res = jax.block_until_ready(jsmplx.fit_rows(
-            problem, sched, data, jnp.tile(hyp.orient, (n, 1)), opts.for_schedule(sched),
-            jnp.tile(hyp.body, (n, 1))))  # fmt: skip
-        err = (evaluate.pa_mpjpe(np.asarray(res.joints)[:, :22], rep(es.joints[:, :22]))
-               * 1000.0).reshape(n, k)  # fmt: skip
+        err, res = fit_each_hypothesis(problem, targets, es.image_sizes, es.focal_lengths,
+                                       es.joints, k, opts)  # fmt: skip
+        n = len(targets)
         loss = np.asarray(res.loss).reshape(n, k)
         picked = err[np.arange(n), np.argmin(np.where(np.isfinite(loss), loss, np.inf), 1)]
         best = err.min(1)

@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 import jsmplx
 from jsmplx import evaluate, openpose
 
-from ._common import append_results, command_line
+from ._common import append_results, command_line, fit_each_hypothesis
 from .fit import demo_prior, eval_set, procedural_model
 
 # joint index of the 21 body joints of the body pose (SMPL-X order, pelvis excluded)
@@ -201,28 +201,17 @@ def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts
     Rows are independent, so this equals running each search (up to round-off). Also reports
     the share of rows that ended each stage on its cap and the mean iterations per stage.
     Returns a markdown table."""
-    import jax
-
     problem = jsmplx.make_problem(model, prior)
-    hyp = jsmplx.make_hypotheses(problem, k)
-    sched = jsmplx.default_schedule(jnp.float32)
     errs, losses, capped, steps = [], [], [], []
     for t, sizes, focal, gt in sets.values():
-        p = len(t)
-        rep = lambda x: np.repeat(np.asarray(x), k, axis=0)  # noqa: E731
-        data, _ = jsmplx.prepare_frames(rep(t), rep(sizes), rep(focal), np.float32)
-        res = jsmplx.fit_rows(problem, sched, data, jnp.tile(hyp.orient, (p, 1)),
-                              opts.for_schedule(sched), jnp.tile(hyp.body, (p, 1)))  # fmt: skip
-        res = jax.block_until_ready(res)
-        errs.append(
-            (evaluate.pa_mpjpe(np.asarray(res.joints)[:, :22], rep(gt)) * 1000).reshape(p, k)
-        )
-        losses.append(np.asarray(res.stage_losses).reshape(p, k, -1))
-        capped.append(np.asarray(res.stage_capped).reshape(p * k, -1))
-        steps.append(np.asarray(res.stage_steps).reshape(p * k, -1))
+        err, res = fit_each_hypothesis(problem, t, sizes, focal, gt, k, opts)
+        errs.append(err)
+        losses.append(np.asarray(res.stage_losses).reshape(len(t), k, -1))
+        capped.append(np.asarray(res.stage_capped).reshape(len(t) * k, -1))
+        steps.append(np.asarray(res.stage_steps).reshape(len(t) * k, -1))
     lines = ["| K | kept M | pruned after | " + " | ".join(sets) + " |",
              "|---|---|---|" + "---|" * len(sets)]  # fmt: skip
-    for kk in sorted({1, 4, 8, k}):
+    for kk in sorted({x for x in (1, 4, 8, k) if x <= k}):  # never more than were fitted
         for m, j in [(kk, None)] + [(m, j) for j in (1, 3) for m in (1, 2) if m < kk]:
             cells = []
             for e, sl in zip(errs, losses, strict=True):
