@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import pathlib
+import queue
 import signal
 import sys
 import threading
@@ -539,6 +540,66 @@ def _render_person(
 # --------------------------------------------------------------------------------------------
 
 
+class _Writer:
+    """One worker thread that runs tasks (the rendering, writing and bookkeeping of fitted
+    batches) in the order they are submitted, while the caller fits the next batch.
+
+    :meth:`submit` waits while ``depth`` tasks are queued, so at most ``depth`` fitted batches
+    wait in memory. :meth:`close` waits until every task has run and re-raises the first
+    error a task raised (tasks catch their own per-person errors; this is for bugs). Setting
+    ``stopping`` makes the tasks stop after the person they are writing, and the remaining
+    tasks are dropped. The thread is a daemon: it never holds up the exit. Waits are timed, so
+    a Ctrl-C reaches the caller at once."""
+
+    def __init__(self, depth: int = 1) -> None:
+        self._queue: queue.Queue[Callable[[], None] | None] = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._closed = False
+        self.stopping = False
+        self._thread = threading.Thread(target=self._loop, name="jsmplx-write", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while True:
+            task = self._queue.get()
+            if task is None:
+                return
+            if self.stopping or self._error is not None:
+                continue
+            try:
+                task()
+            except BaseException as err:  # noqa: BLE001 - re-raised by close()
+                self._error = err
+
+    def _put(self, item: Callable[[], None] | None) -> None:
+        while self._thread.is_alive():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def submit(self, task: Callable[[], None]) -> None:
+        """Queue ``task``; waits while the queue is full."""
+        if self._error is not None:
+            raise self._error
+        self._put(task)
+
+    def close(self, drain: bool = True) -> None:
+        """Run the queued tasks (``drain=False``: drop those not yet started), end the thread
+        and re-raise a task's error."""
+        if not drain:
+            self.stopping = True
+        if not self._closed:
+            self._put(None)
+            self._closed = True
+        while self._thread.is_alive():
+            self._thread.join(timeout=0.1)
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+
 def run_fit(
     options: RunOptions,
     config: FitConfig,
@@ -675,74 +736,44 @@ def run_fit(
                     refresh=False,
                 )
 
-        for number, batch in enumerate(batches, 1):
-            g = batch.gender
-            if g not in engines and g not in dead:
-                phase = "engine_init"
-                t0 = time.perf_counter()
-                try:
-                    eng = engine_factory(
-                        EngineOptions(
-                            config=config,
-                            gender=g,
-                            model_folder=options.model_folder,
-                            vposer_ckpt=options.vposer_ckpt,
-                            num_targets=k,
-                            batch_size=config.batch_size,
-                        )
+        # Writing runs on its own thread (:class:`_Writer`): while the results of batch i are
+        # rendered and written there (numpy, zlib and file I/O), this thread fits batch i+1
+        # (XLA runs without the GIL). Every bookkeeping step after a fit (failures, counts,
+        # progress, scenes) is a task of the writer, so they happen in batch order on one
+        # thread; a fitted batch waits at most one batch for the writer.
+        writer = _Writer()
+
+        def dead_batch(batch: Batch, g: str) -> None:
+            for row in batch.rows:
+                summary.failures.append(
+                    Failure(
+                        str(row.keypoint_path),
+                        f"not fitted: the {g} model could not be loaded",
+                        "model",
+                        frame=row.frame,
+                        person=row.person,
                     )
-                    if not callable(getattr(eng, "fit_batch", None)):
-                        raise TypeError(
-                            f"engine factory returned {type(eng).__name__} without fit_batch"
-                        )
-                    engines[g] = eng
-                    summary.extra.setdefault("devices", _devices())
-                except Exception as err:  # noqa: BLE001 - any model/checkpoint problem
-                    dead[g] = _one_line(err, with_type=False)
-                    src = str(options.model_folder or "embedded body model")
-                    fail(Failure(src, f"cannot build the {g} fitting engine: {dead[g]}", "model"))
-                timing["engine_init_s"] += time.perf_counter() - t0
-            if g in dead:
-                for row in batch.rows:
-                    summary.failures.append(
-                        Failure(
-                            str(row.keypoint_path),
-                            f"not fitted: the {g} model could not be loaded",
-                            "model",
-                            frame=row.frame,
-                            person=row.person,
-                        )
+                )
+                frame_failed.add(row.frame)
+                person_done(row)
+
+        def failed_batch(batch: Batch, reason: str) -> None:
+            for row in batch.rows:
+                fail(
+                    Failure(
+                        str(row.keypoint_path),
+                        reason,
+                        "engine",
+                        frame=row.frame,
+                        person=row.person,
                     )
-                    frame_failed.add(row.frame)
-                    person_done(row)
-                continue
-            phase = "fit"
-            if options.log_batches:
-                log(f"batch {number}: fitting {batch.n_valid} {g} person(s)")
-            t0 = time.perf_counter()
-            try:
-                results = list(engines[g].fit_batch(batch))
-                if len(results) not in (batch.n_valid, batch.batch_size):
-                    raise RuntimeError(
-                        f"engine returned {len(results)} results for {batch.n_valid} persons"
-                    )
-            except Exception as err:  # noqa: BLE001 - an engine bug fails only this batch
-                timing["fit_s"] += time.perf_counter() - t0
-                reason = f"fitting failed: {_one_line(err)}"
-                for row in batch.rows:
-                    fail(
-                        Failure(
-                            str(row.keypoint_path),
-                            reason,
-                            "engine",
-                            frame=row.frame,
-                            person=row.person,
-                        )
-                    )
-                    person_done(row)
-                continue
-            timing["fit_s"] += time.perf_counter() - t0
+                )
+                person_done(row)
+
+        def write_batch(batch: Batch, results: list[PersonResult]) -> None:
             for row, res in zip(batch.rows, results[: batch.n_valid], strict=True):
+                if writer.stopping:  # a second Ctrl-C: stop after the person being written
+                    return
                 bad = _check_result(res)
                 if bad is not None:
                     fail(
@@ -756,22 +787,86 @@ def run_fit(
                     )
                     person_done(row)
                     continue
-                phase = "write"
-                with _defer_interrupt():  # Ctrl-C lands after this person is complete
-                    fp = fingerprint[row.frame, row.person]
-                    if _write_one(options, row, res, out, images, timing, fail, log, fp,
-                                  scene_faces):  # fmt: skip
-                        summary.persons_fitted += 1
-                        frame_fitted.add(row.frame)
-                        summary.fitted.append(
-                            {
-                                "frame": row.frame,
-                                "person": row.person,
-                                "final_loss": float(res.loss[-1]) if len(res.loss) else None,
-                                **_fit_summary(res, summary),
-                            }
+                fp = fingerprint[row.frame, row.person]
+                if _write_one(options, row, res, out, images, timing, fail, log, fp,
+                              scene_faces):  # fmt: skip
+                    summary.persons_fitted += 1
+                    frame_fitted.add(row.frame)
+                    summary.fitted.append(
+                        {
+                            "frame": row.frame,
+                            "person": row.person,
+                            "final_loss": float(res.loss[-1]) if len(res.loss) else None,
+                            **_fit_summary(res, summary),
+                        }
+                    )
+                person_done(row)
+
+        try:
+            for number, batch in enumerate(batches, 1):
+                g = batch.gender
+                if g not in engines and g not in dead:
+                    phase = "engine_init"
+                    t0 = time.perf_counter()
+                    try:
+                        eng = engine_factory(
+                            EngineOptions(
+                                config=config,
+                                gender=g,
+                                model_folder=options.model_folder,
+                                vposer_ckpt=options.vposer_ckpt,
+                                num_targets=k,
+                                batch_size=config.batch_size,
+                            )
                         )
-                    person_done(row)
+                        if not callable(getattr(eng, "fit_batch", None)):
+                            raise TypeError(
+                                f"engine factory returned {type(eng).__name__} without fit_batch"
+                            )
+                        engines[g] = eng
+                        summary.extra.setdefault("devices", _devices())
+                    except Exception as err:  # noqa: BLE001 - any model/checkpoint problem
+                        dead[g] = _one_line(err, with_type=False)
+                        src = str(options.model_folder or "embedded body model")
+                        why = f"cannot build the {g} fitting engine: {dead[g]}"
+                        bad = Failure(src, why, "model")
+                        writer.submit(lambda f=bad: fail(f))
+                    timing["engine_init_s"] += time.perf_counter() - t0
+                if g in dead:
+                    writer.submit(lambda b=batch, g=g: dead_batch(b, g))
+                    continue
+                phase = "fit"
+                if options.log_batches:
+                    log(f"batch {number}: fitting {batch.n_valid} {g} person(s)")
+                t0 = time.perf_counter()
+                try:
+                    results = list(engines[g].fit_batch(batch))
+                    if len(results) not in (batch.n_valid, batch.batch_size):
+                        raise RuntimeError(
+                            f"engine returned {len(results)} results for {batch.n_valid} persons"
+                        )
+                except Exception as err:  # noqa: BLE001 - an engine bug fails only this batch
+                    timing["fit_s"] += time.perf_counter() - t0
+                    reason = f"fitting failed: {_one_line(err)}"
+                    writer.submit(lambda b=batch, r=reason: failed_batch(b, r))
+                    continue
+                timing["fit_s"] += time.perf_counter() - t0
+                phase = "write"  # waiting for the writer to take this batch
+                writer.submit(lambda b=batch, r=results: write_batch(b, r))
+            phase = "write"
+            writer.close()
+        except KeyboardInterrupt:
+            # Interrupted while fitting: the batches fitted before are still written, as they
+            # were when writing ran on this thread. Interrupted while waiting for the writer
+            # (or a second time): the person being written is finished, nothing more.
+            try:
+                if phase != "fit":
+                    raise
+                log("interrupted: writing the persons fitted so far (Ctrl-C again to stop now)")
+                writer.close()
+            except KeyboardInterrupt:
+                writer.close(drain=False)
+            raise
         summary.status = "complete"
     except KeyboardInterrupt:
         summary.status = "interrupted"

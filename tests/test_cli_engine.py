@@ -129,22 +129,18 @@ def _cache_entries(env: dict[str, str]) -> set[str]:
 
 
 def _interrupt_after_first_batch(
-    args: list[str], env: dict[str, str], out: pathlib.Path, old: dict[Any, Any]
+    args: list[str], env: dict[str, str], out: pathlib.Path
 ) -> dict[str, Any]:
     """Start a run with ``--log-batches``, send SIGINT as soon as its log says that the second
     batch's fit started (the message goes out right before the fit), wait for the exit. The
-    first batch's markers must be new by then. A fixed delay after those markers was flaky:
-    on a quiet machine the second fit (3 iterations per stage) could end before it, and in the
-    parallel suite the run once completed. SMALL's 20 iterations per stage keep the fit much
-    longer than the 5 ms polling."""
+    first batch is then being written on the writer thread; the interrupt stops the fitting at
+    once and the first batch's persons are still written (checked by the caller). SMALL's 20
+    iterations per stage keep the fit much longer than the 5 ms polling."""
     log = out.parent / "interrupted.log"
     proc = _jsmplx([*args, "--log-batches"], env, log)
-    first = PERSONS[:2]
     deadline = time.monotonic() + 900
     while time.monotonic() < deadline and proc.poll() is None:
         if "batch 2: fitting" in log.read_text(errors="replace"):
-            markers = [_write.read_done_marker(out, *p) for p in first]
-            assert all(m is not None and m != old[p] for m, p in zip(markers, first, strict=True))
             proc.send_signal(signal.SIGINT)
             break
         time.sleep(0.005)
@@ -172,7 +168,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     rec["edited"] = _run(fit, env, out, "edited")
     rec["entries_edited"] = _cache_entries(env)
     focal = [*fit, "--focal-length", "4000"]
-    rec["interrupted"] = _interrupt_after_first_batch(focal, env, out, rec["edited"]["marker"])
+    rec["interrupted"] = _interrupt_after_first_batch(focal, env, out)
     rec["resumed"] = _run(focal, env, out, "resumed")
     rec["entries_resumed"] = _cache_entries(env)
     return rec
