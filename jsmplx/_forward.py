@@ -213,16 +213,39 @@ def _blend(x: Float[Array, " K"], dirs: Float[Array, "K N"]) -> Float[Array, " N
 
 
 @functools.lru_cache(maxsize=64)
-def _levels(parents: tuple[int, ...]) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
-    """Joints grouped by depth in the tree (static), so the chain is one matmul per level."""
+def _levels(
+    parents: tuple[int, ...],
+) -> tuple[tuple[tuple[np.ndarray, np.ndarray | None], ...], np.ndarray]:
+    """The tree by depth (static): per level below the root, its joints and the index of each
+    one's parent within the level above (``None`` where the parents are that whole level, in
+    order); and ``pos``, the row of every joint in the level-by-level stacking of the joints,
+    so that ``stacked[pos]`` is in joint order."""
     depth = [0] * len(parents)
     for j in range(1, len(parents)):
         depth[j] = depth[parents[j]] + 1
-    out = []
+    order = [np.array([0], dtype=np.int32)]
+    levels = []
     for d in range(1, max(depth) + 1):
         js = np.array([j for j in range(len(parents)) if depth[j] == d], dtype=np.int32)
-        out.append((js, np.array([parents[j] for j in js], dtype=np.int32)))
-    return tuple(out)
+        above = {int(j): i for i, j in enumerate(order[-1])}
+        idx = np.array([above[parents[j]] for j in js], dtype=np.int32)
+        same = idx.size == len(above) and np.array_equal(idx, np.arange(idx.size))
+        levels.append((js, None if same else idx))
+        order.append(js)
+    pos = np.empty(len(parents), dtype=np.int32)
+    pos[np.concatenate(order)] = np.arange(len(parents), dtype=np.int32)
+    return tuple(levels), pos
+
+
+def _mat3(a: Array, b: Array) -> Array:
+    """``a @ b`` for stacks of 3×3 matrices as one elementwise product and sum: XLA fuses it
+    into one loop, where a batched ``dot`` of 3×3 blocks is a slow call per block on a CPU."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+def _matvec3(a: Array, x: Array) -> Array:
+    """``a @ x`` for stacks of 3×3 matrices and 3-vectors (elementwise, as :func:`_mat3`)."""
+    return jnp.sum(a * x[..., None, :], axis=-1)
 
 
 def rigid_transforms(
@@ -231,18 +254,24 @@ def rigid_transforms(
     """Step 5: the kinematic chain.
 
     World transform of joint j: ``G_j = G_parent(j) · [R_j | J_j − J_parent(j)]``, evaluated one
-    tree level at a time (a statically unrolled loop over the ~11 levels of the SMPL-X tree).
-    Returns posed joints ``G_j[:3, 3]`` and the skinning transforms ``[R | t − R·J_rest]``
-    that map rest space to posed space.
+    tree level at a time (a statically unrolled loop over the ~11 levels of the SMPL-X tree):
+    each level's parents are gathered from the level above only, the 3×3 products are
+    elementwise (:func:`_mat3`), and the levels are put back into joint order by one static
+    gather at the end (no scatter per level). Returns posed joints ``G_j[:3, 3]`` and the
+    skinning transforms ``[R | t − R·J_rest]`` that map rest space to posed space.
     """
     par = np.array(parents[1:], dtype=np.int32)
     rel = jnp.concatenate([rest_joints[:1], rest_joints[1:] - rest_joints[par]], axis=0)
-    rot = rotations
-    trans = rel
-    for js, ps in _levels(parents):
-        rot = rot.at[js].set(jnp.einsum("jab,jbc->jac", rot[ps], rotations[js]))
-        trans = trans.at[js].set(jnp.einsum("jab,jb->ja", rot[ps], rel[js]) + trans[ps])
-    skin_t = trans - jnp.einsum("jab,jb->ja", rot, rest_joints)
+    levels, pos = _levels(parents)
+    rot_l, trans_l = [rotations[:1]], [rel[:1]]
+    for js, idx in levels:
+        rp = rot_l[-1] if idx is None else rot_l[-1][idx]
+        tp = trans_l[-1] if idx is None else trans_l[-1][idx]
+        rot_l.append(_mat3(rp, rotations[js]))
+        trans_l.append(_matvec3(rp, rel[js]) + tp)
+    rot = jnp.concatenate(rot_l)[pos]
+    trans = jnp.concatenate(trans_l)[pos]
+    skin_t = trans - _matvec3(rot, rest_joints)
     return trans, jnp.concatenate([rot, skin_t[:, :, None]], axis=-1)
 
 
