@@ -743,31 +743,16 @@ def run_fit(
         # thread; a fitted batch waits at most one batch for the writer.
         writer = _Writer()
 
-        def dead_batch(batch: Batch, g: str) -> None:
+        def fail_batch(batch: Batch, reason: str, kind: str, say: bool = True) -> None:
+            """Every person of ``batch`` failed (``say``: log each one)."""
             for row in batch.rows:
-                summary.failures.append(
-                    Failure(
-                        str(row.keypoint_path),
-                        f"not fitted: the {g} model could not be loaded",
-                        "model",
-                        frame=row.frame,
-                        person=row.person,
-                    )
-                )
-                frame_failed.add(row.frame)
-                person_done(row)
-
-        def failed_batch(batch: Batch, reason: str) -> None:
-            for row in batch.rows:
-                fail(
-                    Failure(
-                        str(row.keypoint_path),
-                        reason,
-                        "engine",
-                        frame=row.frame,
-                        person=row.person,
-                    )
-                )
+                path = str(row.keypoint_path)
+                f = Failure(path, reason, kind, frame=row.frame, person=row.person)
+                if say:
+                    fail(f)
+                else:
+                    summary.failures.append(f)
+                    frame_failed.add(row.frame)
                 person_done(row)
 
         def write_batch(batch: Batch, results: list[PersonResult]) -> None:
@@ -833,7 +818,8 @@ def run_fit(
                         writer.submit(lambda f=bad: fail(f))
                     timing["engine_init_s"] += time.perf_counter() - t0
                 if g in dead:
-                    writer.submit(lambda b=batch, g=g: dead_batch(b, g))
+                    why = f"not fitted: the {g} model could not be loaded"
+                    writer.submit(lambda b=batch, r=why: fail_batch(b, r, "model", say=False))
                     continue
                 phase = "fit"
                 if options.log_batches:
@@ -848,7 +834,7 @@ def run_fit(
                 except Exception as err:  # noqa: BLE001 - an engine bug fails only this batch
                     timing["fit_s"] += time.perf_counter() - t0
                     reason = f"fitting failed: {_one_line(err)}"
-                    writer.submit(lambda b=batch, r=reason: failed_batch(b, r))
+                    writer.submit(lambda b=batch, r=reason: fail_batch(b, r, "engine"))
                     continue
                 timing["fit_s"] += time.perf_counter() - t0
                 phase = "write"  # waiting for the writer to take this batch
