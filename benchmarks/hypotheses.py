@@ -13,12 +13,14 @@ fit). Time per person of a compiled ``fit`` call at B persons, with and without 
 after a warm-up call (so without compilation), with the load average of the machine.
 
     python -m benchmarks.hypotheses [--quick] [--frames 12] [--ks 1,4,8] [--rtols 1e-5,1e-6]
+                                    [--default-rtols 5e-3] [--vposer CKPT]
                                     [--time-batch 64] [--no-write]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 from typing import Any
@@ -123,6 +125,23 @@ def run(model: Any, prior: Any, sets: dict[str, tuple], opts: Any) -> dict[str, 
         print(f"  {name}: mean {err.mean():.1f} median {np.median(err):.1f} max {err.max():.1f} "
               f"mm, {secs:.0f} s", flush=True)  # fmt: skip
     return res
+
+
+def vposer_round_trip(model: Any, prior: Any, es: Any) -> np.ndarray:
+    """Body PA-MPJPE (mm) per frame of ``decode(encode(θ))`` against the truth, for the true
+    body poses ``θ`` of the evaluation set (true shape, orientation, face; hands at rest, which
+    the 22 body joints do not depend on): the error that the prior alone puts on a pose."""
+    import jax
+
+    p = {k: jnp.asarray(v, jnp.float32) for k, v in es.params.items()}
+    z, _ = jsmplx.vposer.encode(prior.vposer, p["body_pose"].reshape(-1, 63))
+    aa, _ = jsmplx.vposer.decode(prior.vposer, z)
+    params = jsmplx.SMPLXParams(betas=p["betas"], expression=p["expression"],
+                                global_orient=p["global_orient"], body_pose=aa.reshape(-1, 63),
+                                jaw_pose=p["jaw_pose"], leye_pose=p["leye_pose"],
+                                reye_pose=p["reye_pose"])  # fmt: skip
+    joints = jax.vmap(lambda q: jsmplx.forward(model, q).joints[:22])(params)
+    return evaluate.pa_mpjpe(np.asarray(joints), es.joints[:, :22]) * 1000
 
 
 def _cells(r: dict[str, Any]) -> str:
@@ -254,6 +273,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--ks", default="1,4,8")
     ap.add_argument("--rtols", default="1e-5")
     ap.add_argument("--time-batch", type=int, default=64)
+    ap.add_argument("--default-rtols", default="",
+                    help="also fit the defaults (collision on) at these stopping tolerances, "
+                    "comma-separated")  # fmt: skip
+    ap.add_argument("--vposer", default=None,
+                    help="a VPoser checkpoint instead of the demo prior")  # fmt: skip
     ap.add_argument("--rows", type=int, default=0, metavar="K",
                     help="instead: the row experiment (every one of K hypotheses fitted as a row, "
                     "collision off, every search evaluated offline)")  # fmt: skip
@@ -272,6 +296,7 @@ def main(argv: list[str] | None = None) -> None:
     d = jsmplx.FitOptions()
     ks = [int(k) for k in args.ks.split(",") if k]
     rtols = [float(r) for r in args.rtols.split(",") if r]
+    default_rtols = [float(r) for r in args.default_rtols.split(",") if r]
     n, tb = args.frames, args.time_batch
     if args.time_child is not None:
         _time_child(args.time_child, tb, d)
@@ -283,9 +308,13 @@ def main(argv: list[str] | None = None) -> None:
     if args.quick:
         n, ks, rtols, tb = 4, [1, d.hypotheses], [], 8
     t_start = time.perf_counter()
+    prior_name = "demo VPoser" if args.vposer is None else f"VPoser `{args.vposer}`"
     model = procedural_model()
-    prior = demo_prior()
+    prior = demo_prior() if args.vposer is None else jsmplx.BodyPrior(
+        kind="vposer", vposer=jsmplx.vposer.load(args.vposer))  # fmt: skip
     es = eval_set(n)
+    trip = vposer_round_trip(model, prior, es)
+    print(f"VPoser round trip of the evaluation poses: {trip.mean():.1f} mm", flush=True)
     hard = hard_frames(model, (5000.0,) if args.quick else (5000.0, 1000.0))
     gt = es.joints[:, :22]
     sets = {
@@ -323,6 +352,11 @@ def main(argv: list[str] | None = None) -> None:
         lines.append(f"| {k} | {b.mean():.1f} / {np.median(b):.1f} / {b.max():.1f} | "
                      f"{_cells(r)} | {np.median(r['px']):.2f} | "
                      f"{int(r['capped'].sum())} of {len(r['err'])} |")  # fmt: skip
+    for rt in default_rtols:  # the defaults (collision on) at other stopping tolerances
+        print(f"defaults (collision on), rtol {rt:g}", flush=True)
+        for k, r in run(model, prior, sets, dataclasses.replace(d, rtol=rt)).items():
+            lines.append(f"| {k}, rtol {rt:g} | – | {_cells(r)} | {np.median(r['px']):.2f} | "
+                         f"{int(r['capped'].sum())} of {len(r['err'])} |")  # fmt: skip
     per_frame = ["| hard pose | mean pose | defaults | winning hypothesis |", "|---|---|---|---|"]
     r = default["hard poses, exact 2D"]
     for i, name in enumerate(hard["names"]):
@@ -349,14 +383,17 @@ def main(argv: list[str] | None = None) -> None:
     load = os.getloadavg()
     elapsed = time.perf_counter() - t_start
     body = (
-        f"Procedural body, float32, demo VPoser. Evaluation set: {n} frames (seed 0; focal "
+        f"Procedural body, float32, {prior_name}. Evaluation set: {n} frames (seed 0; focal "
         f"lengths {sorted(set(es.focal_lengths.tolist()))} px); hard poses: "
         f"{len(hard['names'])} frames built by `benchmarks/hypotheses.py`. Defaults: "
         f"K = {d.hypotheses} hypotheses, the best {d.keep} kept after stage {d.prune_after}, "
         f"rtol {d.rtol:g} over {d.window} iterations, caps {d.max_iters} / "
         f"{d.collision_iters} (collision stages) / {d.camera_iters} (camera), chunks of "
         f"{d.chunk} persons. Body PA-MPJPE in mm, mean / median / max over the frames; the "
-        "mean pose (no fit) is the baseline.\n\n"
+        "mean pose (no fit) is the baseline. The prior's own reconstruction of the evaluation "
+        "poses, decode(encode(true body pose)) with the true shape and orientation, is "
+        f"{trip.mean():.1f} / {np.median(trip):.1f} / {trip.max():.1f} mm: a fit that must "
+        "express its pose through the decoder starts from that.\n\n"
         + "\n".join(lines)
         + "\n\nPer hard pose (mm):\n\n"
         + "\n".join(per_frame)

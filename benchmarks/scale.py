@@ -171,6 +171,8 @@ def main(argv: list[str] | None = None) -> None:
         f"options `{' '.join(extra)}`, the others at their defaults (default: VPoser demo "
         "prior, collision stages, overlays and meshes written), a fresh compile cache per size "
         "(compilation included in the wall time). Peak RSS = ru_maxrss of the fit process. "
+        "The command line writes each batch on a worker thread while it fits the next, so the "
+        "fit and render + write columns overlap and add up to more than the wall time. "
         f"Memory growth from {n0} to {n1} frames: {growth:.1f} KiB/frame. Baseline: the original "
         f"SMPLify-X at {ORIGINAL_S_PER_FRAME} s/frame on this CPU. Load average (1/5/15 min) at "
         f"the start {load0[0]:.1f}/{load0[1]:.1f}/{load0[2]:.1f}, at the end "
