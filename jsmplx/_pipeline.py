@@ -853,6 +853,10 @@ def run_fit(
             except KeyboardInterrupt:
                 writer.close(drain=False)
             raise
+        except BaseException:
+            with contextlib.suppress(BaseException):  # the error below is the one to report
+                writer.close(drain=False)
+            raise
         summary.status = "complete"
     except KeyboardInterrupt:
         summary.status = "interrupted"

@@ -594,6 +594,42 @@ def test_ctrl_c_while_writing_finishes_the_person(
     assert summary["status"] == "interrupted" and summary["persons"]["fitted"] == 1
 
 
+def test_writing_overlaps_the_next_fit(
+    tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The command line writes a fitted batch on its writer thread while it fits the next one:
+    # with slow writing (a sleep per picture), the second batch's fit must start before the
+    # first batch's last picture is written, on another thread, and every person is written.
+    import threading
+    import time
+
+    data, out = tmp_path / "data", tmp_path / "out"
+    _good_folder(data, 3)  # 4 persons: batches of 2
+    real_png, real_fit = _write.write_png, FakeEngine.fit_batch
+    events: list[tuple[str, float, str]] = []
+
+    def slow_png(path: object, image: np.ndarray) -> None:
+        time.sleep(0.05)
+        real_png(path, image)  # type: ignore[arg-type]
+        events.append(("png", time.perf_counter(), threading.current_thread().name))
+
+    def timed_fit(self: FakeEngine, batch: Batch) -> list[PersonResult]:
+        events.append(("fit", time.perf_counter(), threading.current_thread().name))
+        return real_fit(self, batch)
+
+    monkeypatch.setattr(_write, "write_png", slow_png)
+    monkeypatch.setattr(FakeEngine, "fit_batch", timed_fit)
+    assert _fit(data, out, "-q") == 0
+    assert len(_persons_done(out)) == 4
+    fits = [t for kind, t, _ in events if kind == "fit"]
+    pngs = [t for kind, t, _ in events if kind == "png"]
+    assert len(fits) == 2 and len(pngs) >= 8  # overlay and side view per person, scenes
+    first_batch_pngs = sorted(pngs)[:4]  # the two persons of batch 1: 2 pictures each
+    assert fits[1] < first_batch_pngs[-1]  # batch 2 was fitted while batch 1 was written
+    assert {name for kind, _, name in events if kind == "png"} == {"jsmplx-write"}
+    assert {name for kind, _, name in events if kind == "fit"} == {"MainThread"}
+
+
 def test_reference_config_and_underscore_flags(
     tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
