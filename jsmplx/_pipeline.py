@@ -258,7 +258,11 @@ class RunOptions:
 
 @dataclass
 class RunSummary:
-    """Outcome of :func:`run_fit`; :meth:`to_json` is what goes to ``summary.json``."""
+    """Outcome of :func:`run_fit`; :meth:`to_json` is what goes to ``summary.json``.
+
+    ``timing`` holds seconds per phase: ``scan_s``, ``engine_init_s`` and ``fit_s`` on the
+    fitting thread, ``render_s`` and ``write_s`` on the writer thread, which overlap with the
+    fits of later batches; ``total_s`` is the wall time of the run."""
 
     status: str = "running"
     exit_code: int = EXIT_OK
