@@ -723,11 +723,11 @@ def run_fit(
         scene_faces: dict[str, dict[int, np.ndarray]] = {}
 
         def person_done(row: PersonRow) -> None:
+            # a writer task: Ctrl-C reaches the fitting thread, never the middle of a scene
             left[row.frame] -= 1
             if left[row.frame] == 0 and options.render:
                 t0 = time.perf_counter()
-                with _defer_interrupt():
-                    _scene_after_frame(out, row, images, log, scene_faces.pop(row.frame, None))
+                _scene_after_frame(out, row, images, log, scene_faces.pop(row.frame, None))
                 timing["render_s"] += time.perf_counter() - t0
             if left[row.frame] == 0 and progress is not None:
                 progress.update(1)
