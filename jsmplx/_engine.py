@@ -11,6 +11,7 @@ from __future__ import annotations
 import pathlib
 from collections.abc import Sequence
 
+import jax
 import numpy as np
 
 from . import _backend, keypoints, openpose
@@ -23,6 +24,10 @@ from ._model import load_model
 from ._objective import BodyPrior, FitProblem, make_problem, mesh_points, schedule_from_config
 from ._pipeline import EngineOptions, PersonResult
 from .priors import load_gmm
+
+#: one compiled projection for the 2D joints of the results (eager jnp calls on host arrays
+#: would each load a small program of their own)
+_project = jax.jit(project)
 
 __all__ = ["SMPLifyXEngine", "make_engine", "COLLISION_CAPACITY"]
 
@@ -118,7 +123,7 @@ class SMPLifyXEngine:
             joints_cam = out["joints"][i]
             pts = mesh_points(problems[i], joints_cam, out["vertices"][i])
             mapped = pts[np.asarray(problems[i].joint_map)]
-            j2d = np.asarray(project(mapped, cfg.focal_length, center, np.zeros(3)))
+            j2d = np.asarray(_project(mapped, cfg.focal_length, center, np.zeros(3)))
             finite = bool(np.isfinite(out["loss"][i]))
             results.append(
                 PersonResult(

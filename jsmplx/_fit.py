@@ -217,8 +217,8 @@ def self_collision(
         parts, parents = segmentation
     return SelfCollision(
         faces=model.faces,
-        face_parts=jnp.asarray(parts, jnp.int32),
-        part_parents=jnp.asarray(parents, jnp.int32),
+        face_parts=jax.device_put(np.asarray(parts, np.int32)),
+        part_parents=jax.device_put(np.asarray(parents, np.int32)),
         max_collisions=max_collisions,
         max_vertices=max_vertices,
         sigma=sigma,
@@ -356,14 +356,14 @@ def make_hypotheses(problem: FitProblem, k: int, dtype: Any = None) -> Hypothese
             if problem.prior.kind == "vposer":
                 from .vposer import encode
 
-                mean, _ = encode(problem.prior.vposer, jnp.asarray(aa, dt))
+                mean, _ = encode(problem.prior.vposer, np.asarray(aa, np.dtype(dt)))
                 body = np.asarray(mean, np.float64)
             else:
                 body = aa
         bodies.append(body)
-    return Hypotheses(
-        orient=jnp.asarray(np.stack(orients), dt), body=jnp.asarray(np.stack(bodies), dt)
-    )
+    dt = jax.dtypes.canonicalize_dtype(dt)
+    return Hypotheses(orient=jax.device_put(np.asarray(np.stack(orients), dt)),
+                      body=jax.device_put(np.asarray(np.stack(bodies), dt)))  # fmt: skip
 
 
 def _zeros_variables(problem: FitProblem, dtype: Any) -> FitVariables:
@@ -678,6 +678,19 @@ def prepare_frames(
     point cannot turn a row into NaN. Returns the :class:`FrameData` batch and a ``valid`` flag
     per row (some keypoint with positive confidence).
     """
+    data, valid = _host_frames(targets, image_sizes, focal_lengths, dtype)
+    return jax.device_put(data), valid
+
+
+def _host_frames(
+    targets: Float[np.ndarray, "R T 3"],
+    image_sizes: Float[np.ndarray, "R 2"],
+    focal_lengths: Float[np.ndarray, " R"] | float,
+    dtype: Any,
+) -> tuple[FrameData, np.ndarray]:
+    """:func:`prepare_frames` with numpy arrays in the :class:`FrameData` (cast on the host:
+    a cast or an index on the device is a small compiled program each, and a process loads
+    every one of them from the compile cache, ~50 ms apiece on a CPU)."""
     t = np.array(targets, dtype=np.float64)
     bad = ~np.isfinite(t).all(-1) | (t[..., 2] < 0)
     t[bad] = 0.0
@@ -685,13 +698,14 @@ def prepare_frames(
     sizes = np.asarray(image_sizes, np.float64).reshape(-1, 2)
     r = t.shape[0]
     f = np.broadcast_to(np.asarray(focal_lengths, np.float64), (r,))
+    dt = jax.dtypes.canonicalize_dtype(dtype)
     data = FrameData(
-        keypoints=jnp.asarray(t[..., :2], dtype),
-        confidence=jnp.asarray(t[..., 2], dtype),
-        focal_length=jnp.asarray(f, dtype),
-        center=jnp.asarray(sizes / 2.0, dtype),
-        image_height=jnp.asarray(sizes[:, 1], dtype),
-        init_depth=jnp.zeros((r,), dtype),
+        keypoints=np.asarray(t[..., :2], dt),
+        confidence=np.asarray(t[..., 2], dt),
+        focal_length=np.asarray(f, dt),
+        center=np.asarray(sizes / 2.0, dt),
+        image_height=np.asarray(sizes[:, 1], dt),
+        init_depth=np.zeros((r,), dt),
     )
     return data, valid
 
@@ -786,7 +800,7 @@ def fit(
     hyp = make_hypotheses(problem, options.hypotheses, dtype)
     sizes = np.broadcast_to(np.asarray(image_sizes, np.float64), (p, 2))
     focal = np.broadcast_to(np.asarray(focal_lengths, np.float64), (p,))
-    data, valid = prepare_frames(targets, sizes, focal, dtype)
+    data, valid = _host_frames(targets, sizes, focal, dtype)  # padded on the host below
     devices = jax.local_devices()
     unit = max(1, options.chunk) * len(devices)
     chunks: list[Any] = []

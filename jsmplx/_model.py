@@ -264,6 +264,19 @@ def _vertex_ids(
     return ids
 
 
+def _coordinate_major(dirs: np.ndarray, out: np.ndarray, block: int = 256) -> None:
+    """Write blend directions ``dirs[v, c, k]`` (the file's layout) into ``out[k, c·V + v]``
+    (coordinate-major, :attr:`SMPLXModel.blend_cm`), cast to ``out``'s dtype in the same
+    pass (one rounding, as a cast of the float64 values). The transposition goes in blocks of
+    ``block`` vertices: a whole-array strided copy of the 10,475 × 3 × 486 pose directions
+    takes about 1 s on a CPU, most of the loading time of an official file, the blocked one
+    a tenth of that."""
+    nv, nc, nk = dirs.shape
+    view = out.reshape(nk, nc, nv)
+    for s in range(0, nv, block):
+        view[:, :, s : s + block] = dirs[s : s + block].transpose(2, 1, 0)
+
+
 def load_model(
     path: str | os.PathLike[str],
     *,
@@ -349,7 +362,6 @@ def load_model(
     posedirs = _get(raw, "posedirs", p)
     npose = 9 * (nj - 1)
     _check_shape(posedirs, (nv, 3, npose), "posedirs", p)
-    posedirs_cm = posedirs.transpose(2, 1, 0).reshape(npose, 3 * nv)
 
     j_regressor = _get(raw, "J_regressor", p)
     _check_shape(j_regressor, (nj, nv), "J_regressor", p)
@@ -410,10 +422,13 @@ def load_model(
 
     sd64 = shapedirs.astype(np.float64)
     jr64 = j_regressor.astype(np.float64)
+    blend_cm = np.empty((shapedirs.shape[-1] + npose, 3 * nv), np_dtype)
+    _coordinate_major(shapedirs, blend_cm[: shapedirs.shape[-1]])
+    _coordinate_major(posedirs, blend_cm[shapedirs.shape[-1] :])
     return SMPLXModel(
         v_template=f(v_template),
         shapedirs=f(shapedirs),
-        blend_cm=f(np.concatenate([sd64.transpose(2, 1, 0).reshape(-1, 3 * nv), posedirs_cm])),
+        blend_cm=jax.device_put(blend_cm),
         j_regressor=f(j_regressor),
         lbs_weights=f(weights),
         faces=i(faces),

@@ -96,7 +96,13 @@ class StageWeights(eqx.Module):
 
 def default_schedule(dtype: Any = jnp.float32) -> StageWeights:
     """The five stages of SMPLify-X (REFERENCE §6), stacked along a leading axis."""
-    return StageWeights(**{k: jnp.asarray(v, dtype) for k, v in _SCHEDULE.items()})
+    return _stacked(_SCHEDULE, dtype)
+
+
+def _stacked(values: dict[str, Any], dtype: Any) -> StageWeights:
+    """A :class:`StageWeights` of float lists, cast on the host and transferred once each."""
+    dt = jax.dtypes.canonicalize_dtype(dtype)
+    return StageWeights(**{k: jax.device_put(np.asarray(v, dt)) for k, v in values.items()})
 
 
 _CONFIG_KEYS = dict(
@@ -125,7 +131,7 @@ def schedule_from_config(config: Any, dtype: Any = jnp.float32) -> StageWeights:
     n = {len(v) for v in values.values()}
     if len(n) != 1:
         raise ValueError(f"stage weight lists have different lengths: {sorted(n)}")
-    return StageWeights(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
+    return _stacked(values, dtype)
 
 
 def stage(schedule: StageWeights, i: int) -> StageWeights:
@@ -243,10 +249,11 @@ def make_problem(
         model=model,
         joints=joints_model(model),
         prior=prior,
-        joint_map=jnp.asarray(np.maximum(jmap, 0), jnp.int32),
-        base_weights=jnp.asarray(base, dt),
-        is_hand=jnp.asarray(is_hand),
-        is_face=jnp.asarray(is_face),
+        # cast on the host, then one transfer each (a cast on the device is a compiled program)
+        joint_map=jax.device_put(np.maximum(jmap, 0).astype(np.int32)),
+        base_weights=jax.device_put(base.astype(np.dtype(dt))),
+        is_hand=jax.device_put(is_hand),
+        is_face=jax.device_put(is_face),
         rho=float(rho),
         depth_weight=float(depth_weight),
         collision=collision,

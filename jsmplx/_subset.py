@@ -86,7 +86,7 @@ def joints_model(model: SMPLXModel) -> JointsModel:
     lookup[subset] = np.arange(subset.size, dtype=np.int32)
     # numpy, then one device_put per array: eager JAX ops and jnp.asarray compile a program each
     jr, vt, sd = (np.asarray(a) for a in (model.j_regressor, model.v_template, model.shapedirs))
-    pd = np.asarray(model.posedirs_cm)
+    pd = np.asarray(model.blend_cm)[model.num_betas + model.num_expression_coeffs :]
     cols = (subset[:, None] + model.num_vertices * np.arange(3)).reshape(-1)  # coordinate-major
     return JointsModel(
         model=model,

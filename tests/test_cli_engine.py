@@ -263,6 +263,17 @@ def test_second_run_reuses_the_persistent_compile_cache(runs: dict[str, Any]) ->
     assert _compile_s(resumed["log"]) < _compile_s(first["log"]) / 3
 
 
+def test_a_warm_run_loads_only_its_three_programs(runs: dict[str, Any]) -> None:
+    # every program a process uses costs a load from the cache (~50 ms each on a CPU, 41 of
+    # them before the host-side set-up was moved to numpy): a warm run loads the fit program,
+    # the VPoser encoder of the starting poses and the projection of the results, and
+    # compiles nothing new
+    log = runs["edited"]["log"]
+    loaded = re.findall(r"Persistent compilation cache hit for 'jit_(\w+)'", log)
+    assert log.count("Compiling ") == len(loaded), "a program was compiled, not loaded"
+    assert sorted(loaded) == [PROGRAM, "encode", "project"], loaded
+
+
 def test_ctrl_c_during_a_compiled_call_keeps_completed_persons(runs: dict[str, Any]) -> None:
     stop, before, out = runs["interrupted"], runs["edited"], runs["out"]
     assert stop["code"] == 130, stop["log"][-3000:]

@@ -91,7 +91,10 @@ def face_parts_from_weights(
     joint index (``argmax``). This replaces the reference's separate segmentation file
     (REFERENCE §7).
     """
-    return jnp.argmax(jnp.sum(lbs_weights[faces], axis=1), axis=-1).astype(jnp.int32)
+    # numpy in, numpy out (host-side set-up needs no compiled program); traceable otherwise
+    host = isinstance(faces, np.ndarray) and isinstance(lbs_weights, np.ndarray)
+    xp = np if host else jnp
+    return xp.argmax(xp.sum(lbs_weights[faces], axis=1), axis=-1).astype(xp.int32)
 
 
 # --- reading the reference's segmentation pickle -------------------------------------------------
