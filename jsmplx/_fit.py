@@ -47,6 +47,7 @@ from ._objective import (
     objective,
     pair_mesh,
     stage,
+    without_face,
 )
 from ._rotations import matrix_to_axis_angle, rodrigues
 from ._solver import DEFAULT_METHOD, SolveStats, minimize
@@ -90,6 +91,10 @@ class FitOptions:
       shoulder distance (px) under which its flipped row is added.
     - ``use_collision``: the self-collision term from stage ``collision_start`` on (set by
       :meth:`for_schedule`; ``None``: no collision stage).
+    - ``face_free_stages``: the number of leading annealing stages whose face keypoints weigh
+      0 (set by :meth:`for_schedule`; 0: none known). Their stages without collision run
+      on the problem's face-free joints model (:func:`jsmplx._objective.without_face`): the
+      same objective, value and gradient, without posing the face landmarks.
     - ``collision_every``: detection cadence. Colliding pairs are detected every
       ``collision_every`` iterations and reused in between (the L-BFGS memory restarts at
       each detection); a collision stage ends after a block whose solve met the tolerance.
@@ -106,6 +111,7 @@ class FitOptions:
     use_collision: bool = True
     collision_start: int | None = None
     collision_every: int = 30
+    face_free_stages: int = 0
     hypotheses: int = 8
     keep: int = 2
     prune_after: int = 3
@@ -113,10 +119,13 @@ class FitOptions:
 
     def for_schedule(self, schedule: StageWeights) -> FitOptions:
         """These options with ``collision_start`` set to the first stage of ``schedule`` whose
-        collision weight is non-zero (host-side; the split must be static)."""
+        collision weight is non-zero and ``face_free_stages`` to the number of leading stages
+        whose ``face_joints`` weight is 0 (host-side; the splits must be static)."""
         coll = np.asarray(schedule.collision) > 0
         start = int(np.argmax(coll)) if (self.use_collision and coll.any()) else None
-        return dataclasses.replace(self, collision_start=start)
+        face = np.asarray(schedule.face_joints) != 0
+        free = int(np.argmax(face)) if face.any() else face.size
+        return dataclasses.replace(self, collision_start=start, face_free_stages=free)
 
 
 class SelfCollision(eqx.Module):
@@ -449,7 +458,7 @@ def _stage_range(
     if hi <= lo:
         return v, None
 
-    def plain(v, w):
+    def plain(v, w, problem=problem):
         fn = lambda y, args: objective(y, data, w, problem)  # noqa: E731
         y, st = _solve(fn, v, None, opts.max_iters, opts)
         capped = _capped(st, opts.max_iters)
@@ -499,8 +508,15 @@ def _stage_range(
         split = min(max(opts.collision_start, lo), hi)
     outs = []
     sub = lambda a, b: jax.tree_util.tree_map(lambda x: x[a:b], schedule)  # noqa: E731
-    if split > lo:
-        v, o = jax.lax.scan(plain, v, sub(lo, split))
+    # stages without collision: those whose face keypoints weigh 0 on the face-free problem
+    # (the same objective, cheaper; one scan each, so the default schedule has one copy)
+    free = min(max(opts.face_free_stages, lo), split)
+    if free > lo:
+        nf = without_face(problem)
+        v, o = jax.lax.scan(lambda v, w: plain(v, w, nf), v, sub(lo, free))
+        outs.append(o)
+    if split > free:
+        v, o = jax.lax.scan(plain, v, sub(free, split))
         outs.append(o)
     if split < hi:
         v, o = jax.lax.scan(colliding, v, sub(split, hi))

@@ -57,6 +57,7 @@ __all__ = [
     "with_surface_targets",
     "model_points",
     "mesh_points",
+    "without_face",
 ]
 
 # The published 5-stage schedule (REFERENCE §6).
@@ -200,7 +201,10 @@ class FitProblem(eqx.Module):
     body prior, the target→joint map, the base joint weights and the collision set-up.
 
     ``joint_map`` indexes :func:`model_points`: the model's output joints, then the points of
-    ``surface`` (:func:`with_surface_targets`; ``None``: every target is a joint)."""
+    ``surface`` (:func:`with_surface_targets`; ``None``: every target is a joint).
+    ``joints_no_face``: the joints-only model without the face landmarks
+    (:func:`jsmplx._subset.joints_model` with ``face=False``), which the fit uses in the
+    stages whose face keypoints weigh 0 (:func:`without_face`; ``None``: not used)."""
 
     model: SMPLXModel
     joints: JointsModel
@@ -213,6 +217,17 @@ class FitProblem(eqx.Module):
     depth_weight: float = eqx.field(static=True, default=100.0)
     collision: Any = None  # a jsmplx.collision.SelfCollision (or None)
     surface: SurfaceTargets | None = None
+    joints_no_face: JointsModel | None = None
+
+
+def without_face(problem: FitProblem) -> FitProblem:
+    """``problem`` with its face-free joints model (``joints_no_face``) in place of ``joints``:
+    the same objective, value and gradient in every stage whose ``face_joints`` weight is 0
+    (the face landmarks are placeholders there, multiplied by 0), at a lower cost. ``problem``
+    itself where it has none."""
+    if problem.joints_no_face is None:
+        return problem
+    return eqx.tree_at(lambda p: p.joints, problem, problem.joints_no_face)
 
 
 def make_problem(
@@ -248,6 +263,7 @@ def make_problem(
     return FitProblem(
         model=model,
         joints=joints_model(model),
+        joints_no_face=joints_model(model, face=False) if model.kind == "smplx" else None,
         prior=prior,
         # cast on the host, then one transfer each (a cast on the device is a compiled program)
         joint_map=jax.device_put(np.maximum(jmap, 0).astype(np.int32)),

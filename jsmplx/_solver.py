@@ -790,6 +790,11 @@ def minimize(
         # the state holds f and aux of the last accepted iterate (the returned y) and f(y0):
         # no extra evaluation, so each stage carries one copy of fn in the compiled program
         value, aux, initial = sol.state.f_info.f, sol.aux, sol.state.f_start
+        # a non-finite first evaluation (y0 itself) ends the solve before any state update:
+        # f_info and f_start then hold init's zeros, which must not read as a loss of 0
+        unset = (sol.state.num_accepted_steps == 0) & (sol.result == optx.RESULTS.nonfinite)
+        value = jnp.where(unset, jnp.nan, value)
+        initial = jnp.where(unset, jnp.nan, initial)
     else:
         value, aux = fn_aux(y, args)
         initial = fn_aux(y0, args)[0]

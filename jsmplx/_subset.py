@@ -72,18 +72,27 @@ class JointsModel(eqx.Module):
     dynamic_corner_idx: Int[Array, "79 17 3"]
 
 
-def joints_model(model: SMPLXModel) -> JointsModel:
-    """Build the joint-vertex subset of ``model`` (numpy, outside ``jit``; once per model)."""
+def joints_model(model: SMPLXModel, face: bool = True) -> JointsModel:
+    """Build the joint-vertex subset of ``model`` (numpy, outside ``jit``; once per model).
+
+    ``face=False``: the subset holds the 21 vertex joints only (nose, eyes, ears, toes, heels,
+    fingertips; REFERENCE §2) and every face landmark reads the first subset vertex instead of
+    its own corners. The body, hand and vertex joints are then exact and the landmarks are
+    placeholders: for a stage whose face keypoints weigh 0, where the objective, its value and
+    its gradient do not depend on them (the data term multiplies them by 0). It saves the posing
+    of the landmark corners (55 of the 76 subset vertices of the embedded body)."""
     faces = np.asarray(model.faces)
     need = [np.asarray(model.vertex_joint_ids)]
     lmk = faces[np.asarray(model.lmk_faces_idx)].reshape(-1, 3)
-    need.append(lmk.reshape(-1))
     dyn = faces[np.asarray(model.dynamic_lmk_faces_idx)] if model.use_face_contour else None
-    if dyn is not None:
-        need.append(dyn.reshape(-1))
+    if face:
+        need.append(lmk.reshape(-1))
+        if dyn is not None:
+            need.append(dyn.reshape(-1))
     subset = np.unique(np.concatenate(need))
     lookup = np.zeros(model.num_vertices, np.int32)
     lookup[subset] = np.arange(subset.size, dtype=np.int32)
+    # face=False: the landmarks' corners are not in the subset, and lookup sends them to row 0
     # numpy, then one device_put per array: eager JAX ops and jnp.asarray compile a program each
     jr, vt, sd = (np.asarray(a) for a in (model.j_regressor, model.v_template, model.shapedirs))
     pd = np.asarray(model.blend_cm)[model.num_betas + model.num_expression_coeffs :]

@@ -21,7 +21,10 @@ from jsmplx._objective import (
     default_schedule,
     gmof,
     make_problem,
+    objective,
     schedule_from_config,
+    stage,
+    without_face,
 )
 from jsmplx._rotations import rodrigues
 from jsmplx._subset import forward_joints, joints_model
@@ -158,6 +161,40 @@ def test_subset_path_equals_full_forward(golden):
         full = jax.vmap(jsmplx.forward, in_axes=(None, 0))(m, p).joints
         np.testing.assert_allclose(sub, full, atol=2e-6)
         assert jm.vertices.v_template.shape[0] < m.num_vertices
+
+
+def test_face_free_problem_is_the_same_objective_where_the_face_weighs_zero(model, batch):
+    # stages 1-4 of the default schedule give the face keypoints weight 0: there the fit uses
+    # the joints model without the landmark corners (placeholders for the landmarks); value
+    # and gradient must equal the full problem's, and differ where the face has weight
+    prior = BodyPrior(kind="l2")
+    problem = make_problem(model, prior)
+    free = without_face(problem)
+    assert free.joints.vertices.v_template.shape[0] < problem.joints.vertices.v_template.shape[0]
+    sched = default_schedule(jnp.float64)
+    opts = FitOptions().for_schedule(sched)
+    assert opts.face_free_stages == 4  # face_joints = (0, 0, 0, 0, 2)
+    data, _ = prepare_frames(batch, np.tile([1000.0, 800.0], (3, 1)), dtype=np.float64)
+    d = jax.tree_util.tree_map(lambda x: x[0], data)
+    rng = np.random.default_rng(3)
+    v = jsmplx.FitVariables(
+        transl=jnp.asarray([0.1, -0.2, 12.0]), global_orient=jnp.asarray(rng.normal(size=3)),
+        body=jnp.asarray(rng.normal(size=63) * 0.2), betas=jnp.asarray(rng.normal(size=10)),
+        expression=jnp.asarray(rng.normal(size=10)), jaw_pose=jnp.asarray(rng.normal(size=3)),
+        leye_pose=jnp.zeros(3), reye_pose=jnp.zeros(3),
+        left_hand_pose=jnp.asarray(rng.normal(size=6)),
+        right_hand_pose=jnp.asarray(rng.normal(size=6)))  # fmt: skip
+    for i in range(5):
+        w = stage(sched, i)
+        f = lambda v, pr, w=w: objective(v, d, w, pr)[0]  # noqa: E731
+        (a, ga), (b, gb) = (jax.value_and_grad(f)(v, pr) for pr in (problem, free))
+        flat = lambda g: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)])  # noqa: E731
+        ga, gb = flat(ga), flat(gb)
+        if i < opts.face_free_stages:
+            np.testing.assert_allclose(b, a, rtol=1e-12)
+            np.testing.assert_allclose(gb, ga, rtol=1e-9, atol=1e-9 * np.abs(ga).max())
+        else:  # the face keypoints count: the placeholders change the objective
+            assert abs(float(b) - float(a)) > 1e-3 * abs(float(a))
 
 
 def test_gmof_and_depth_guess():

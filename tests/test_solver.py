@@ -425,3 +425,15 @@ def test_constant_loss_stops_after_exactly_one_window() -> None:
         _, st = minimize(lambda y, a: jnp.sum(0.0 * y) + 5.0, jnp.ones(3), max_steps=50,
                          rtol=1e-9, atol=-1.0, window=window)  # fmt: skip
         assert bool(st.converged) and int(st.num_steps) == window
+
+
+def test_non_finite_start_reports_nan_not_zero() -> None:
+    # optimistix ends a solve whose first evaluation (y0 itself) is non-finite before any
+    # state update; the loss must then read as NaN (it read as 0.0, which won a hypothesis
+    # search against every finite loss); a finite row beside it in a vmap is unaffected
+    fn = lambda y, a: jnp.sum((y - 1.0) ** 2)  # noqa: E731
+    y0 = jnp.array([[jnp.nan, 1.0], [3.0, -1.0]])
+    solve = lambda y: minimize(fn, y, max_steps=30, rtol=1e-6, window=5)  # noqa: E731
+    _, st = jax.vmap(solve)(y0)
+    assert np.isnan(st.value[0]) and np.isnan(st.initial_value[0])
+    assert st.value[1] < 1e-6 and float(st.initial_value[1]) == 8.0
