@@ -200,12 +200,18 @@ def test_vertex_joints_at_extremities(raw):
         assert np.linalg.norm(tip - d.points[f"left_{name}_tip"]) < 0.012
 
 
-def test_generation_is_deterministic(raw):
+def test_generation_is_deterministic_and_equals_the_shipped_body(raw):
+    # the cache's file comes from the shipped arrays (jsmplx/data), which must be exactly
+    # what the generator makes now: every array, bit for bit
+    assert _build._current(_build.SHIPPED_NEUTRAL)
     again = _build.generate_arrays()
-    for key in ("v_template", "f", "weights", "J_regressor", "shapedirs", "hands_componentsl",
-                "lmk_faces_idx", "lmk_bary_coords", "dynamic_lmk_faces_idx", "vertex_joint_ids",
-                "face_parts"):  # fmt: skip
+    assert sorted(again) == sorted(raw)
+    for key in raw:
+        if key == "generation_stats":  # seconds the generation took, then mesh counts
+            np.testing.assert_array_equal(again[key][2:], raw[key][2:], err_msg=key)
+            continue
         np.testing.assert_array_equal(again[key], raw[key], err_msg=key)
+        assert again[key].dtype == raw[key].dtype, key
 
 
 def test_frames_reproject_exactly(cache, tmp_path):

@@ -260,6 +260,22 @@ def write_models(body: dict[str, np.ndarray], gender: str = "neutral") -> dict[s
     return paths
 
 
+#: The neutral SMPL-X arrays as :func:`generate_arrays` makes them, shipped with the package
+#: (``jsmplx/data``): generating them takes 12–16 s on the 2-core CPU, a quarter of a user's
+#: first small job. Used while its stored generator version is the current one;
+#: ``tests/test_synthetic.py`` checks that it equals a fresh generation.
+SHIPPED_NEUTRAL = pathlib.Path(__file__).resolve().parents[1] / "data" / "procedural_neutral.npz"
+
+
+def neutral_arrays() -> dict[str, np.ndarray]:
+    """The neutral body's SMPL-X arrays: the shipped file (:data:`SHIPPED_NEUTRAL`) when it
+    holds the current generator version, else :func:`generate_arrays`."""
+    if _current(SHIPPED_NEUTRAL):
+        with np.load(SHIPPED_NEUTRAL, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    return generate_arrays()
+
+
 def model_path(layout: str = "smplx", gender: str = "neutral") -> pathlib.Path:
     """Path of the procedural body's model file in ``layout``, generating it on first use.
 
@@ -280,7 +296,7 @@ def model_path(layout: str = "smplx", gender: str = "neutral") -> pathlib.Path:
     if _current(path, _version(g)):
         return path
     if g == "neutral":
-        write_models(generate_arrays(), g)
+        write_models(neutral_arrays(), g)
         return path
     with np.load(model_path("smplx", "neutral"), allow_pickle=False) as data:
         neutral = {k: data[k] for k in data.files}
