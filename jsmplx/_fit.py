@@ -94,7 +94,9 @@ class FitOptions:
     - ``face_free_stages``: the number of leading annealing stages whose face keypoints weigh
       0 (set by :meth:`for_schedule`; 0: none known). Their stages without collision run
       on the problem's face-free joints model (:func:`jsmplx._objective.without_face`): the
-      same objective, value and gradient, without posing the face landmarks.
+      same objective, value and gradient, without posing the face landmarks. Like
+      ``collision_start`` it must describe the schedule the options are used with (a schedule
+      whose face weights are non-zero there would be fitted to placeholder landmarks).
     - ``collision_every``: detection cadence. Colliding pairs are detected every
       ``collision_every`` iterations and reused in between (the L-BFGS memory restarts at
       each detection); a collision stage ends after a block whose solve met the tolerance.

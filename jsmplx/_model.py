@@ -269,8 +269,8 @@ def _coordinate_major(dirs: np.ndarray, out: np.ndarray, block: int = 256) -> No
     (coordinate-major, :attr:`SMPLXModel.blend_cm`), cast to ``out``'s dtype in the same
     pass (one rounding, as a cast of the float64 values). The transposition goes in blocks of
     ``block`` vertices: a whole-array strided copy of the 10,475 × 3 × 486 pose directions
-    takes about 1 s on a CPU, most of the loading time of an official file, the blocked one
-    a tenth of that."""
+    took 0.6 s in a warm process and 1.3 s in a fresh one on the 2-core CPU, the blocked one
+    0.07 s and 0.7 s."""
     nv, nc, nk = dirs.shape
     view = out.reshape(nk, nc, nv)
     for s in range(0, nv, block):

@@ -106,9 +106,9 @@ def sweep_rows(
     row), the schedule batched along with the rows. Every leaf of the result gets leading axes
     ``(W, R)``. This is ``vmap`` over the weight axis of ``vmap`` over the rows, flattened into
     one ``vmap``: the nested form crashes XLA's CPU algebraic simplifier (jax 0.10.2) on the
-    full fit. Static: ``opts`` (set its ``collision_start`` from the base schedule; the
-    perturbations keep zero weights zero) and the model's counts; traced: the weights, the
-    data."""
+    full fit. Static: ``opts`` (set its ``collision_start`` and ``face_free_stages`` from the
+    base schedule; the perturbations keep zero weights zero) and the model's counts; traced:
+    the weights, the data."""
     w = jax.tree_util.tree_leaves(schedules)[0].shape[0]
     r = orient0.shape[0]
     rep_w = lambda x: jnp.repeat(x, r, axis=0)  # noqa: E731  (weight set k for rows k*R … k*R+R-1)
