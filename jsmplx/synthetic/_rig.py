@@ -189,8 +189,11 @@ def joint_regressor(v: np.ndarray, joints: np.ndarray) -> np.ndarray:
 
 
 def face_parts(weights: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Per-face part label: the joint with the largest summed weight over the face's corners."""
-    return np.argmax(weights[faces].sum(1), axis=1).astype(np.int64)
+    """Per-face part label: the joint with the largest summed weight over the face's corners
+    (:func:`jsmplx.collision.face_parts_from_weights`, the collision term's rule), int64."""
+    from ..collision._parts import face_parts_from_weights
+
+    return face_parts_from_weights(np.asarray(faces), np.asarray(weights)).astype(np.int64)
 
 
 def vertex_joint_ids(d: Design, v: np.ndarray, labels: np.ndarray) -> np.ndarray:
