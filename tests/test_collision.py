@@ -346,6 +346,38 @@ def test_penalty_gradient_matches_finite_differences():
         np.testing.assert_allclose(float(jnp.vdot(g, d)), float(fd), rtol=1e-5, atol=1e-8)
 
 
+@pytest.mark.parametrize("edge", [1e-2, 1e-3])
+@pytest.mark.parametrize("sine", [1e-2, 1e-3, 1e-4, 1e-6])
+def test_sliver_receiver_has_a_finite_float32_gradient(edge, sine):
+    """A flat triangle (height ``sine · edge``) with a point inside its cone: the float32
+    gradient is finite, and near the float64 one where the height is ≥ 1 µm (measured: at most
+    1.6e-3 relative). The form with ``|α × β|⁴`` in the reverse pass gave inf/NaN from
+    ``edge = 1 mm, sine = 1e-3`` on."""
+    tri = np.array([[0, 0, 0], [edge, 0, 0], [0.5 * edge, sine * edge, 0]]) + [0.1, 0.2, 0.3]
+    o, r, n, valid = _circumcircle_np(tri)
+    assert valid
+    pt = (o + 0.2 * r * np.array([1.0, 0, 0]) - 3e-5 * n)[None]
+    f = jax.grad(lambda t, p: C.cone_field(t, p).sum(), argnums=(0, 1))
+    g64 = f(jnp.asarray(tri), jnp.asarray(pt))
+    g32 = f(jnp.asarray(tri, jnp.float32), jnp.asarray(pt, jnp.float32))
+    assert float(C.cone_field(jnp.asarray(tri), jnp.asarray(pt))[0]) > 0
+    for a, b in zip(g32, g64, strict=True):
+        assert np.all(np.isfinite(np.asarray(a)))
+        if sine * edge >= 1e-6:
+            err = float(jnp.abs(a.astype(jnp.float64) - b).max() / jnp.abs(b).max())
+            assert err < 2e-3
+
+
+def _circumcircle_np(tri):
+    """Circumcentre, radius and unit normal by a 3×3 solve (float64), as in _numpy_penalty."""
+    a, b, c = tri
+    n = np.cross(b - a, c - a)
+    n = n / np.linalg.norm(n)
+    o = np.linalg.solve(np.stack([b - a, c - a, n]),
+                        [(b @ b - a @ a) / 2, (c @ c - a @ a) / 2, n @ a])  # fmt: skip
+    return o, np.linalg.norm(a - o), n, True
+
+
 def test_penalty_is_safe_and_zero_without_pairs():
     tri = jnp.asarray(_soup(10), jnp.float64)
     tri = tri.at[0].set(jnp.zeros((3, 3))).at[1, 2].set(tri[1, 0])  # a point and a segment

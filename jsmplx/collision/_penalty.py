@@ -30,21 +30,34 @@ def _circumcircle(tri: Float[Array, "*b 3 3"]):
     ``r = |α| |β| |α − β| / (2|α × β|)``, ``n = (α × β) / |α × β|`` (the orientation of
     ``(b − a) × (c − a)``). A triangle is degenerate when ``|α × β| ≤ ε |α| |β|`` (ε the machine
     epsilon): its outputs are finite placeholders with zero gradient and ``valid`` is false.
+
+    Evaluated scale-free, on ``α/s`` and ``β/s`` with ``s² = |α|² + |β|²``, and with the
+    ``|α × β|²`` of ``o`` split as ``(α × β)/|α × β|`` times ``1/|α × β|``: the reverse pass then
+    divides by ``|α × β|²`` of a unit-size triangle, not by ``|α × β|⁴`` of a millimetre one,
+    which overflows float32 for slivers of millimetre triangles (``sin ∠ ≲ 10⁻³``) and turned
+    finite penalties into non-finite gradients.
     """
     a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
     al = a - c
     be = b - c
+    s2 = _dot(al, al) + _dot(be, be)
+    sized = s2 > 0
+    s = jnp.sqrt(jnp.where(sized, s2, 1))
+    al = al / s[..., None]
+    be = be / s[..., None]
     cr = jnp.cross(al, be)
     sq = _dot(cr, cr)
     aa, bb = _dot(al, al), _dot(be, be)
     d = al - be
     cc = _dot(d, d)
     eps = jnp.finfo(tri.dtype).eps
-    valid = sq > (eps * eps) * aa * bb
-    sq_s = jnp.where(valid, sq, 1)
-    o = c + jnp.cross(aa[..., None] * be - bb[..., None] * al, cr) / (2 * sq_s[..., None])
-    r = jnp.sqrt(jnp.where(valid, aa * bb * cc / (4 * sq_s), 1))
-    n = cr / jnp.sqrt(sq_s)[..., None]
+    valid = sized & (sq > (eps * eps) * aa * bb)
+    area2 = jnp.sqrt(jnp.where(valid, sq, 1))  # |α × β| of the unit-size triangle
+    n = cr / area2[..., None]
+    o = c + s[..., None] * jnp.cross(aa[..., None] * be - bb[..., None] * al, n) / (
+        2 * area2[..., None]
+    )
+    r = s * jnp.sqrt(jnp.where(valid, aa * bb * cc, 1)) / (2 * area2)
     return o, r, n, valid
 
 
