@@ -13,7 +13,6 @@ from . import gender as gender
 from . import keypoints as keypoints
 from . import openpose as openpose
 from . import priors as priors
-from . import sequence as sequence
 from . import vposer as vposer
 from ._backend import backend_choices as backend_choices
 from ._backend import cpu_device_count as cpu_device_count
@@ -100,11 +99,12 @@ __version__ = "0.1.0"
 
 
 def __getattr__(name: str) -> object:
-    """:mod:`jsmplx.synthetic` is imported on first use (it needs trimesh; the rest does not)."""
-    if name == "synthetic":
+    """:mod:`jsmplx.synthetic` (trimesh, scipy) and :mod:`jsmplx.sequence` (scipy) are imported
+    on first use: ``jsmplx fit`` on images does not need them at start-up."""
+    if name in ("synthetic", "sequence"):
         import importlib
 
-        return importlib.import_module(".synthetic", __name__)
+        return importlib.import_module(f".{name}", __name__)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [

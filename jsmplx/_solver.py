@@ -33,7 +33,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
-import jaxopt
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 
@@ -746,6 +745,8 @@ def minimize(
     fn_aux: Callable = lambda x, a: fn_tree(unravel(x), a)  # noqa: E731
 
     if method == "jaxopt_lbfgs_zoom":
+        import jaxopt  # here, not at import: a comparison method only (0.3 s of start-up)
+
         solver = jaxopt.LBFGS(
             fun=fn_aux,
             has_aux=True,

@@ -16,8 +16,7 @@ import time
 
 import numpy as np
 
-from . import _face, _mesh, _rig, _shape
-from ._sdf import body_sdf
+from . import _face, _shape
 from ._spec import (
     FLOOR_Y,
     GENDER_SPECS,
@@ -69,6 +68,9 @@ def generate_arrays(spec: BodySpec | None = None) -> dict[str, np.ndarray]:
     (the matrix U of ``_shape``: betas = U.T @ traits), ``expression_names``, ``smpl_hand_joints``
     (2, 3) and ``generator_version``. ``posedirs`` are zeros: the stand-in has no pose correctives.
     """
+    from . import _mesh, _rig  # here: trimesh and scipy are needed to generate only
+    from ._sdf import body_sdf
+
     spec = BodySpec() if spec is None else spec
     t0 = time.perf_counter()
     d = build_design(spec)
@@ -140,6 +142,8 @@ def gendered_arrays(neutral: dict[str, np.ndarray], gender: str) -> dict[str, np
     the traits moved about the gendered mean (directions of its own), and the hand PCA is that of
     the gendered hand; the expression fields are kept. Deterministic; a few seconds.
     """
+    from . import _rig
+
     spec = GENDER_SPECS[gender]
     d0, d1 = build_design(GENDER_SPECS["neutral"]), build_design(spec)
     w = neutral["weights"]
@@ -176,6 +180,8 @@ def layout_arrays(body: dict[str, np.ndarray], layout: str) -> dict[str, np.ndar
     weights. The mesh, shape directions and vertex joints are shared; regressor rows are those
     of SMPL-X (plus, for SMPL, rows for the two hand joints).
     """
+    from . import _rig
+
     if layout == "smplx":
         return dict(body)
     head = _IDX["head"]

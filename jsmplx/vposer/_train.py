@@ -22,7 +22,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._network import (
@@ -228,6 +227,8 @@ def train(
         / config.learning_rates[i]
         for i in range(len(config.learning_rates) - 1)
     }
+    import optax  # here: training only (0.15 s of every start-up otherwise)
+
     schedule = optax.piecewise_constant_schedule(config.learning_rates[0], boundaries)
     opt = optax.adam(schedule, b1=config.adam_b1)
     opt_state = opt.init(eqx.filter(params, eqx.is_inexact_array))
