@@ -45,16 +45,17 @@ def reprojection(out: pathlib.Path) -> list[tuple[str, float, float]]:
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 iterations per stage")
-    ap.add_argument("--iters", type=int, default=None)
+    ap.add_argument("--iters", type=int, default=None,
+                    help="cap per stage (default: the command line's, as a user runs it)")
     ap.add_argument("--no-write", action="store_true", help="do not append to RESULTS.md")
     args = ap.parse_args(argv)
-    iters = args.iters or (3 if args.quick else 30)
+    iters = args.iters or (3 if args.quick else None)
+    budget = [] if iters is None else ["--maxiters", str(iters)]
     with tempfile.TemporaryDirectory() as tmp:
         out = pathlib.Path(tmp) / "out"
         t0 = time.perf_counter()
         code = jsmplx.main(["fit", "--data-folder", str(DATA), "--output-folder", str(out),
-                            "--maxiters", str(iters), "--batch-size", "5", "--no-progress",
-                            "-q"])  # fmt: skip
+                            *budget, "--batch-size", "5", "--no-progress", "-q"])  # fmt: skip
         wall = time.perf_counter() - t0
         rows = reprojection(out)
     rel = [e / h * 100 for _, e, h in rows]
@@ -63,9 +64,12 @@ def main(argv: list[str] | None = None) -> dict:
     for (n, e, h), r in zip(rows, rel, strict=True):
         lines.append(f"| {n} | {e:.1f} | {h:.0f} | {r:.2f} % |")
     body = (
-        f"The 2 photos of `tests/data/real_openpose` (5 persons), `jsmplx fit` with {iters} "
-        "L-BFGS iterations per stage, the embedded procedural body and the demo VPoser, "
-        f"batch of 5 (exit code {code}; wall time {wall:.0f} s including compilation, shared "
+        "The 2 photos of `tests/data/real_openpose` (5 persons), `jsmplx fit` with "
+        + ("the command line's defaults (search, collision, stopping tolerance and caps)"
+           if iters is None else f"at most {iters} L-BFGS iterations per stage")
+        + ", the embedded procedural body and the demo VPoser, "
+        f"batch of 5 (exit code {code}; wall time {wall:.0f} s, compilation included unless the "
+        "compile cache had the program; shared "
         f"machine: an upper bound). Persons fitted: {len(rows)} of 5. Median over persons of "
         f"the body reprojection error relative to the person's height: **{np.median(rel):.2f} %** "
         "(target ≤ 3 %).\n\n" + "\n".join(lines) + "\n"
