@@ -11,7 +11,6 @@ Pure numpy with a seed; used for synthetic data and for training the demo VPoser
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 __all__ = [
     "JOINT_NAMES",
@@ -150,6 +149,8 @@ def euler_to_axis_angle(euler_deg: np.ndarray) -> np.ndarray:
     """(…, 3) Euler angles in degrees (x, y, z; intrinsic ZYX, ``R = Rz·Ry·Rx``) → axis-angle."""
     flat = euler_deg.reshape(-1, 3)
     # intrinsic ZYX: R = Rz(z) · Ry(y) · Rx(x)
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial costs 0.1 s at import
+
     rot = Rotation.from_euler("ZYX", flat[:, ::-1], degrees=True)
     return rot.as_rotvec().reshape(euler_deg.shape)
 

@@ -22,6 +22,7 @@ is held out; the snapshot with the best held-out loss is kept.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import pathlib
@@ -33,7 +34,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, Float, Int
 
 from ..vposer._network import Linear
@@ -99,6 +99,8 @@ def _l2(tree: Any) -> Array:
 
 
 def _ce(z: Float[Array, "b 2"], labels: Int[Array, " b"]) -> Array:
+    import optax  # here, not at import: training only
+
     return jnp.mean(optax.softmax_cross_entropy_with_integer_labels(z, labels))
 
 
@@ -161,7 +163,12 @@ def _batches(rng: np.random.Generator, n: int, bs: int) -> np.ndarray:
     return rng.permutation(n)[: steps * bs].reshape(steps, bs)
 
 
-_ADAM = optax.scale_by_adam()
+@functools.cache
+def _adam() -> Any:
+    """Adam's moment scaling (optax, imported on first use: training only)."""
+    import optax
+
+    return optax.scale_by_adam()
 
 
 @eqx.filter_jit
@@ -171,7 +178,7 @@ def _full_step(
     """One Adam step of the whole network (train-mode batch norm); ``lr``, ``wd`` are traced,
     so every stage and run with the same shapes shares one compiled program."""
     (loss, upd), g = eqx.filter_value_and_grad(classifier_loss, has_aux=True)(p, x, y, wd)
-    u, s = _ADAM.update(g, s, eqx.filter(p, eqx.is_inexact_array))
+    u, s = _adam().update(g, s, eqx.filter(p, eqx.is_inexact_array))
     u = jax.tree_util.tree_map(lambda a: -lr * a, u)
     return _keep_running(eqx.apply_updates(p, u), upd), s, loss
 
@@ -186,7 +193,7 @@ def _head_step(
         return _ce(h(f), y) + 0.5 * wd * (jnp.sum(h.weight**2) + jnp.sum(h.bias**2))
 
     loss, g = jax.value_and_grad(loss_fn)(fc)
-    u, s = _ADAM.update(g, s, fc)
+    u, s = _adam().update(g, s, fc)
     return eqx.apply_updates(fc, jax.tree_util.tree_map(lambda a: -lr * a, u)), s, loss
 
 
@@ -275,7 +282,7 @@ def _aux_step(
     (loss, upd), g = eqx.filter_value_and_grad(_aux_loss, has_aux=True)(
         m, x, y, t, wd, aw, kp, hw, stages, sigma
     )
-    u, s = _ADAM.update(g, s, eqx.filter(m, eqx.is_inexact_array))
+    u, s = _adam().update(g, s, eqx.filter(m, eqx.is_inexact_array))
     u = jax.tree_util.tree_map(lambda a: -lr * a, u)
     new = eqx.apply_updates(m, u)
     return (_keep_running(new[0], upd), *new[1:]), s, loss
@@ -396,7 +403,7 @@ def train(
 
     def full_stage(lrs: tuple[float, ...], epochs_per_lr: int, stage: str) -> None:
         nonlocal params
-        state = _ADAM.init(eqx.filter(params, eqx.is_inexact_array))
+        state = _adam().init(eqx.filter(params, eqx.is_inexact_array))
         for e in range(epochs_per_lr * len(lrs)):
             lr = lrs[e // epochs_per_lr]
             tot = 0.0
@@ -419,7 +426,7 @@ def train(
             if aux_keypoints is not None
         )
         model: tuple[Any, ...] = (params, head, hm_heads)
-        state = _ADAM.init(eqx.filter(model, eqx.is_inexact_array))
+        state = _adam().init(eqx.filter(model, eqx.is_inexact_array))
         epochs = config.scratch_epochs
         for e in range(epochs):
             lr = config.scratch_lr * 0.5 * (1.0 + math.cos(math.pi * e / epochs))
@@ -455,7 +462,7 @@ def train(
 
     f_all = feats(False)
     f_flip = feats(True) if config.flip else f_all
-    hstate = _ADAM.init(params.fc)
+    hstate = _adam().init(params.fc)
     fc = params.fc
     for e in range(config.epochs_per_lr * len(config.head_lrs)):
         lr = config.head_lrs[e // config.epochs_per_lr]
