@@ -265,20 +265,27 @@ def test_vmap_jit_and_no_retrace():
 # --- penalty ---------------------------------------------------------------------------------
 
 
+def _circumcircle_np(tri):
+    """Circumcentre, radius and unit normal ``(b − a) × (c − a)`` of a triangle by a 3×3 linear
+    solve (float64); None for a zero-area triangle."""
+    a, b, c = tri
+    n = np.cross(b - a, c - a)
+    if np.linalg.norm(n) == 0:
+        return None
+    n = n / np.linalg.norm(n)
+    o = np.linalg.solve(np.stack([b - a, c - a, n]),
+                        [(b @ b - a @ a) / 2, (c @ c - a @ a) / 2, n @ a])  # fmt: skip
+    return o, np.linalg.norm(a - o), n
+
+
 def _numpy_penalty(tri, pairs, sigma, penalize_outside=True):
     """Eq. (1)–(4) evaluated directly, circumcentre by a 3x3 linear solve."""
 
     def cone(rec, pts):
-        a, b, c = rec
-        n = np.cross(b - a, c - a)
-        if np.linalg.norm(n) == 0:
+        circle = _circumcircle_np(rec)
+        if circle is None:
             return np.zeros(3)
-        n = n / np.linalg.norm(n)
-        m = np.stack([b - a, c - a, n])
-        rhs = np.array([(b @ b - a @ a) / 2, (c @ c - a @ a) / 2, n @ a])
-        rhs[:2] -= (b - a) @ np.zeros(3)
-        o = np.linalg.solve(m, rhs)
-        r = np.linalg.norm(a - o)
+        o, r, n = circle
         out = np.zeros(3)
         for k, v in enumerate(pts):
             x = n @ (v - o)
@@ -354,8 +361,7 @@ def test_sliver_receiver_has_a_finite_float32_gradient(edge, sine):
     1.6e-3 relative). The form with ``|α × β|⁴`` in the reverse pass gave inf/NaN from
     ``edge = 1 mm, sine = 1e-3`` on."""
     tri = np.array([[0, 0, 0], [edge, 0, 0], [0.5 * edge, sine * edge, 0]]) + [0.1, 0.2, 0.3]
-    o, r, n, valid = _circumcircle_np(tri)
-    assert valid
+    o, r, n = _circumcircle_np(tri)
     pt = (o + 0.2 * r * np.array([1.0, 0, 0]) - 3e-5 * n)[None]
     f = jax.grad(lambda t, p: C.cone_field(t, p).sum(), argnums=(0, 1))
     g64 = f(jnp.asarray(tri), jnp.asarray(pt))
@@ -366,16 +372,6 @@ def test_sliver_receiver_has_a_finite_float32_gradient(edge, sine):
         if sine * edge >= 1e-6:
             err = float(jnp.abs(a.astype(jnp.float64) - b).max() / jnp.abs(b).max())
             assert err < 2e-3
-
-
-def _circumcircle_np(tri):
-    """Circumcentre, radius and unit normal by a 3×3 solve (float64), as in _numpy_penalty."""
-    a, b, c = tri
-    n = np.cross(b - a, c - a)
-    n = n / np.linalg.norm(n)
-    o = np.linalg.solve(np.stack([b - a, c - a, n]),
-                        [(b @ b - a @ a) / 2, (c @ c - a @ a) / 2, n @ a])  # fmt: skip
-    return o, np.linalg.norm(a - o), n, True
 
 
 def test_penalty_is_safe_and_zero_without_pairs():
