@@ -6,6 +6,9 @@ demo VPoser, on
 - the fixed synthetic evaluation set (seed 0), exact and noisy 2D;
 - a hard-pose subset built here: deep squat, kneeling, sitting, crossed arms, crossed legs and a
   side view (walk turned 90°), each at f = 5000 px and f = 1000 px, exact 2D, 640×640;
+- with ``--everyday``, instead: the eight everyday poses that issue 12 measured on (arms down,
+  wave, walk, deep squat, reach, head turn, kick, think), rebuilt from their names, at
+  1000×1000 px and f = 5000 px, exact and noisy 2D;
 
 with the defaults (collision on), then with the collision term off against the number of
 hypotheses K and the stop tolerance rtol. The baseline in the same tables is the mean pose (no
@@ -15,6 +18,7 @@ after a warm-up call (so without compilation), with the load average of the mach
     python -m benchmarks.hypotheses [--quick] [--frames 12] [--ks 1,4,8] [--rtols 1e-5,1e-6]
                                     [--default-rtols 5e-3] [--vposer CKPT]
                                     [--time-batch 64] [--no-write]
+    python -m benchmarks.hypotheses --everyday
 """
 
 from __future__ import annotations
@@ -69,13 +73,57 @@ HARD_POSES: dict[str, tuple[dict[str, tuple[float, float, float]], float, float]
 }  # fmt: skip
 
 
-def hard_frames(model: Any, focals: tuple[float, ...] = (5000.0, 1000.0)) -> dict[str, Any]:
-    """Exact 2D targets (118), image sizes, focal lengths, true joints and names of the hard
-    poses, the body filling 70 % of a 640-px image height."""
+#: The eight everyday poses of issue 12's measurement (arms down, wave, walk, deep squat, reach,
+#: head turn, kick, think), in the same convention as :data:`HARD_POSES` (left-side frames as in
+#: :mod:`jsmplx._posegen`: shoulder lowering -z and forward flexion -y on the left, +z / +y on
+#: the right; elbow flexion -y left, +y right; hip flexion -x; knee flexion +x). They are a
+#: reconstruction from the poses' names, not the issue's frames.
+EVERYDAY_POSES: dict[str, tuple[dict[str, tuple[float, float, float]], float, float]] = {
+    "arms down": ({"left_shoulder": (0, 0, -75), "right_shoulder": (0, 0, 75),
+                   "left_elbow": (0, -10, 0), "right_elbow": (0, 10, 0)}, 0, 0),
+    "wave": ({"left_shoulder": (0, 0, -75), "left_elbow": (0, -10, 0),
+              "right_shoulder": (-90, 0, 10), "right_elbow": (0, 110, 0),
+              "right_wrist": (0, 0, -10)}, 15, 0),
+    "walk": ({"left_hip": (-25, 0, 3), "right_hip": (15, 0, -3), "right_knee": (35, 0, 0),
+              "left_knee": (10, 0, 0), "left_shoulder": (0, 20, -75),
+              "right_shoulder": (0, 20, 75), "left_elbow": (0, -25, 0),
+              "right_elbow": (0, 30, 0)}, -30, 0),
+    "deep squat": ({"left_hip": (-115, -5, 15), "right_hip": (-115, 5, -15),
+                    "left_knee": (135, 0, 0), "right_knee": (135, 0, 0),
+                    "left_ankle": (-20, 0, 0), "right_ankle": (-20, 0, 0),
+                    "spine1": (25, 0, 0), "spine2": (10, 0, 0),
+                    "left_shoulder": (0, -60, -50), "right_shoulder": (0, 60, 50),
+                    "left_elbow": (0, -30, 0), "right_elbow": (0, 30, 0)}, 10, 0),
+    "reach": ({"right_shoulder": (0, 70, -40), "right_elbow": (0, 10, 0),
+               "left_shoulder": (0, 0, -70), "left_elbow": (0, -15, 0),
+               "spine1": (0, 0, -8), "spine2": (0, 0, -6), "left_hip": (0, 0, 8)}, -20, 0),
+    "head turn": ({"left_shoulder": (0, 0, -75), "right_shoulder": (0, 0, 75),
+                   "left_elbow": (0, -15, 0), "right_elbow": (0, 15, 0),
+                   "neck": (0, 35, 0), "head": (5, 20, 0)}, 20, 0),
+    "kick": ({"right_hip": (-70, 0, -5), "right_knee": (20, 0, 0), "right_ankle": (20, 0, 0),
+              "left_knee": (10, 0, 0), "spine1": (-8, 0, 0), "left_shoulder": (0, 10, -40),
+              "right_shoulder": (0, 10, 40), "left_elbow": (0, -20, 0),
+              "right_elbow": (0, 20, 0)}, -40, 0),
+    "think": ({"right_shoulder": (0, 45, 60), "right_elbow": (0, 140, 0),
+               "right_wrist": (0, 0, -30), "left_shoulder": (0, -35, -65),
+               "left_elbow": (0, -100, 0), "neck": (15, 0, 0), "head": (10, 0, 0)}, 25, 0),
+}  # fmt: skip
+
+
+def hard_frames(
+    model: Any,
+    focals: tuple[float, ...] = (5000.0, 1000.0),
+    poses: dict[str, tuple[dict[str, tuple[float, float, float]], float, float]] | None = None,
+    size: int = 640,
+) -> dict[str, Any]:
+    """Exact 2D targets (118), image sizes, focal lengths, true joints, true parameters and
+    names of ``poses`` (default :data:`HARD_POSES`) at each focal length, the body filling
+    70 % of the height of a ``size``-px square image."""
     jmap = openpose.model_joint_map("smplx")
-    out: dict[str, list] = {"targets": [], "sizes": [], "focal": [], "joints": [], "names": []}
+    out: dict[str, list] = {"targets": [], "sizes": [], "focal": [], "joints": [], "names": [],
+                            "params": []}  # fmt: skip
     for f in focals:
-        for name, (pose, yaw, pitch) in HARD_POSES.items():
+        for name, (pose, yaw, pitch) in (HARD_POSES if poses is None else poses).items():
             euler = np.zeros((21, 3))
             for joint, xyz in pose.items():
                 euler[_JOINTS.index(joint)] = xyz
@@ -85,15 +133,18 @@ def hard_frames(model: Any, focals: tuple[float, ...] = (5000.0, 1000.0)) -> dic
             p = jsmplx.SMPLXParams(global_orient=jnp.asarray(rot.as_rotvec(), jnp.float32),
                                    body_pose=jnp.asarray(aa.reshape(63), jnp.float32))  # fmt: skip
             j = np.asarray(jsmplx.forward(model, p).joints, np.float64)
-            j = j - 0.5 * (j.max(0) + j.min(0)) + [0.0, 0.0, f * 1.7 / (0.7 * 640)]
-            x = jsmplx.project(jnp.asarray(j[np.maximum(jmap, 0)]), f, jnp.array([320.0, 320.0]),
+            shift = -0.5 * (j.max(0) + j.min(0)) + [0.0, 0.0, f * 1.7 / (0.7 * size)]
+            j = j + shift
+            c = size / 2.0
+            x = jsmplx.project(jnp.asarray(j[np.maximum(jmap, 0)]), f, jnp.array([c, c]),
                                jnp.zeros(3))  # fmt: skip
             out["targets"].append(np.c_[np.asarray(x), (jmap >= 0).astype(float)])
-            out["sizes"].append([640.0, 640.0])
+            out["sizes"].append([float(size), float(size)])
             out["focal"].append(f)
             out["joints"].append(j[:22])
+            out["params"].append((p, shift))
             out["names"].append(f"{name}, f {f:.0f}")
-    return {k: (v if k == "names" else np.asarray(v)) for k, v in out.items()}
+    return {k: (v if k in ("names", "params") else np.asarray(v)) for k, v in out.items()}
 
 
 def _project_error(out: dict[str, Any], targets: np.ndarray, sizes: np.ndarray,
@@ -264,6 +315,62 @@ def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts
     return "\n".join(lines)
 
 
+def everyday(argv: list[str] | None, record: bool) -> None:
+    """Issue 12's own measurement, reconstructed: the eight :data:`EVERYDAY_POSES` at
+    1000 x 1000 px and f = 5000 px, exact 2D and with 3 px noise and 10 % of the points
+    dropped (no outliers), fitted with the defaults and with the collision term off; the mean
+    pose as the baseline. Per-pose errors, the summary the targets are stated in, and the
+    median body reprojection error."""
+    t_start = time.perf_counter()
+    model, prior = procedural_model(), demo_prior()
+    ev = hard_frames(model, (5000.0,), EVERYDAY_POSES, 1000)
+    noise = jsmplx.NoiseOptions(pixel_sigma=3.0, drop=0.1, wrong=0.0)
+    noisy = jsmplx.corrupt_targets(ev["targets"], noise, np.random.default_rng(0))
+    sets = {
+        "exact 2D": (ev["targets"], ev["sizes"], ev["focal"], ev["joints"]),
+        "noisy 2D": (noisy, ev["sizes"], ev["focal"], ev["joints"]),
+    }
+    rest = np.asarray(jsmplx.forward(model, jsmplx.SMPLXParams()).joints)[:22]
+    base = evaluate.pa_mpjpe(np.broadcast_to(rest, ev["joints"].shape), ev["joints"]) * 1000
+    d = jsmplx.FitOptions()
+    runs = {}
+    for label, opts in (("defaults", d), ("collision off", jsmplx.FitOptions(use_collision=False))):
+        print(label, flush=True)
+        runs[label] = run(model, prior, sets, opts)
+    head = ["| set | mean pose: mean / median / max | " + " | ".join(
+        f"jsmplx {k}: mean / median / max" for k in runs) + " | median reprojection, "
+        + " / ".join(runs) + " (px) |", "|---|---|" + "---|" * len(runs) + "---|"]  # fmt: skip
+    for name in sets:
+        cells = " | ".join(_cells(r[name]) for r in runs.values())
+        px = " / ".join(f"{np.median(r[name]['px']):.2f}" for r in runs.values())
+        head.append(f"| {name} | {base.mean():.1f} / {np.median(base):.1f} / {base.max():.1f} "
+                    f"| {cells} | {px} |")  # fmt: skip
+    per = ["| pose | mean pose | " + " | ".join(f"{k}, {s}" for k in runs for s in sets)
+           + " | winning hypothesis (defaults, exact) |",
+           "|---|---|" + "---|" * (len(runs) * len(sets)) + "---|"]  # fmt: skip
+    for i, name in enumerate(ev["names"]):
+        cells = " | ".join(f"{runs[k][s]['err'][i]:.1f}" for k in runs for s in sets)
+        hyp = jsmplx.HYPOTHESES[int(runs["defaults"]["exact 2D"]["hyp"][i])][0]
+        per.append(f"| {name.split(',')[0]} | {base[i]:.0f} | {cells} | {hyp} |")
+    load = os.getloadavg()
+    body = (
+        "The eight poses that issue 12 names (arms down, wave, walk, deep squat, reach, head "
+        "turn, kick, think), rebuilt from their names in `benchmarks/hypotheses.py` "
+        "(`EVERYDAY_POSES`; not the issue's own frames), procedural body, demo VPoser, "
+        "float32, 1000 x 1000 px, f = 5000 px; exact 2D, then 3 px noise with 10 % of the "
+        "points dropped (no outliers, seed 0). Body PA-MPJPE in mm (22 body joints); the mean "
+        "pose (no fit) is the baseline. Issue 12's targets: exact mean <= 25, median <= 20, no "
+        "frame above 60 mm; noisy mean <= 35 mm; exact median reprojection <= 2 px.\n\n"
+        + "\n".join(head) + "\n\nPer pose (mm):\n\n" + "\n".join(per)
+        + f"\n\nLoad average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}; wall "
+        f"time {time.perf_counter() - t_start:.0f} s."
+    )
+    print(body)
+    if record:
+        append_results("Hypotheses: issue 12's eight everyday poses", body,
+                       command_line("hypotheses", argv))
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true",
@@ -292,12 +399,18 @@ def main(argv: list[str] | None = None) -> None:
                     help="--time-only: host-device counts to time, comma-separated (default: "
                     "1 and jsmplx.cpu_device_count())")
     ap.add_argument("--time-child", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--everyday", action="store_true",
+                    help="instead: issue 12's eight everyday poses (1000 px, f = 5000), exact "
+                    "and noisy, defaults and collision off")  # fmt: skip
     args = ap.parse_args(argv)
     d = jsmplx.FitOptions()
     ks = [int(k) for k in args.ks.split(",") if k]
     rtols = [float(r) for r in args.rtols.split(",") if r]
     default_rtols = [float(r) for r in args.default_rtols.split(",") if r]
     n, tb = args.frames, args.time_batch
+    if args.everyday:
+        everyday(argv, not args.no_write)
+        return
     if args.time_child is not None:
         _time_child(args.time_child, tb, d)
         return
