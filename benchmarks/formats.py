@@ -24,7 +24,7 @@ row closest to the ground truth (an oracle: what a perfect choice among the K st
 could reach).
 
     python -m benchmarks.formats [--quick] [--frames N] [--iters N] [--no-write] [--no-ablation]
-        [--hip-weights W1,W2,...] [--oracle K]
+        [--hip-weights W1,W2,...] [--oracle K] [--everyday]
 """
 
 from __future__ import annotations
@@ -113,6 +113,21 @@ def oracle_table(
     return "\n".join(lines) + "\n\n"
 
 
+def everyday_set() -> jsmplx.EvalSet:
+    """The eight everyday poses of issue 12 (:data:`benchmarks.hypotheses.EVERYDAY_POSES`,
+    1000×1000 px, f = 5000 px) as an :class:`jsmplx.EvalSet` with exact targets only (its noisy
+    targets are the exact ones), joints with the face contour and vertices of the true body."""
+    from .fit import procedural_model
+    from .hypotheses import EVERYDAY_POSES, hard_frames
+
+    ev = hard_frames(procedural_model(use_face_contour=True), (5000.0,), EVERYDAY_POSES, 1000)
+    return jsmplx.EvalSet(
+        seed=0, targets_exact=ev["targets"], targets_noisy=ev["targets"],
+        image_sizes=ev["sizes"], focal_lengths=ev["focal"], joints=ev["joints_all"],
+        vertices=ev["vertices"], params={}, noise=jsmplx.NoiseOptions(),
+    )  # fmt: skip
+
+
 def body_error_mm(res: dict, es: jsmplx.EvalSet) -> np.ndarray:
     """Per-frame body PA-MPJPE (22 body joints, similarity-aligned) in mm."""
     nb = 22
@@ -129,6 +144,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-ablation", action="store_true", help="skip the ablation rows")
     ap.add_argument("--hip-weights", type=lambda a: [float(x) for x in a.split(",")], default=[],
                     help="comma-separated surface-hip weights to try on coco17 (ablation rows)")
+    ap.add_argument("--everyday", action="store_true",
+                    help="the eight everyday poses of issue 12 (benchmarks.hypotheses, "
+                    "1000 px, f = 5000) instead of the evaluation set")  # fmt: skip
     ap.add_argument("--oracle", type=int, default=0,
                     help="also fit each of the first K hypotheses as its own row (0: off)")
     args = ap.parse_args(argv)
@@ -138,7 +156,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     model = jsmplx.load_model(synthetic.model_path(), dtype=jnp.float32)
     prior = jsmplx.BodyPrior(kind="vposer", vposer=vposer.load_demo())
-    es = jsmplx.make_eval_set(n, seed=args.seed)
+    es = everyday_set() if args.everyday else jsmplx.make_eval_set(n, seed=args.seed)
+    n = len(es)
     v_rest = np.asarray(model.v_template)
     j_rest = np.asarray(model.j_regressor) @ v_rest
     hip_ids = keypoints.lateral_hip_vertices(v_rest, j_rest)
@@ -197,9 +216,12 @@ def main(argv: list[str] | None = None) -> dict:
 
     load = os.getloadavg()
     budget = budget_text(opts.for_schedule(jsmplx.default_schedule()))
+    frames = ("the eight everyday poses of issue 12, rebuilt (`benchmarks.hypotheses."
+              "EVERYDAY_POSES`; 1000×1000 px, f = 5000 px)" if args.everyday else
+              f"{n} synthetic frames of the fixed evaluation set (seed {args.seed}, focal "
+              f"lengths {sorted(set(es.focal_lengths.tolist()))} px, 640×640)")  # fmt: skip
     body = (
-        f"{n} synthetic frames of the fixed evaluation set (seed {args.seed}, focal lengths "
-        f"{sorted(set(es.focal_lengths.tolist()))} px, 640×640), procedural body (official "
+        f"{frames[0].upper()}{frames[1:]}, procedural body (official "
         f"size), float32, demo VPoser, no collision term, {budget}. "
         "Each format's detector places its keypoints on the true body (COCO and OpenPose "
         f"COCO-18 hips on the hip surface, vertices {hip_ids}), projected exactly; the surface "

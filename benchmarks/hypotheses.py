@@ -116,12 +116,13 @@ def hard_frames(
     poses: dict[str, tuple[dict[str, tuple[float, float, float]], float, float]] | None = None,
     size: int = 640,
 ) -> dict[str, Any]:
-    """Exact 2D targets (118), image sizes, focal lengths, true joints, true parameters and
-    names of ``poses`` (default :data:`HARD_POSES`) at each focal length, the body filling
-    70 % of the height of a ``size``-px square image."""
+    """Exact 2D targets (118), image sizes, focal lengths, true body joints (22), true
+    parameters with the camera shift, all true joints and vertices, and names of ``poses``
+    (default :data:`HARD_POSES`) at each focal length, the body filling 70 % of the height of
+    a ``size``-px square image."""
     jmap = openpose.model_joint_map("smplx")
     out: dict[str, list] = {"targets": [], "sizes": [], "focal": [], "joints": [], "names": [],
-                            "params": []}  # fmt: skip
+                            "params": [], "joints_all": [], "vertices": []}  # fmt: skip
     for f in focals:
         for name, (pose, yaw, pitch) in (HARD_POSES if poses is None else poses).items():
             euler = np.zeros((21, 3))
@@ -132,7 +133,8 @@ def hard_frames(
                    * Rotation.from_euler("x", pitch, degrees=True))  # fmt: skip
             p = jsmplx.SMPLXParams(global_orient=jnp.asarray(rot.as_rotvec(), jnp.float32),
                                    body_pose=jnp.asarray(aa.reshape(63), jnp.float32))  # fmt: skip
-            j = np.asarray(jsmplx.forward(model, p).joints, np.float64)
+            o = jsmplx.forward(model, p)
+            j = np.asarray(o.joints, np.float64)
             shift = -0.5 * (j.max(0) + j.min(0)) + [0.0, 0.0, f * 1.7 / (0.7 * size)]
             j = j + shift
             c = size / 2.0
@@ -142,6 +144,8 @@ def hard_frames(
             out["sizes"].append([float(size), float(size)])
             out["focal"].append(f)
             out["joints"].append(j[:22])
+            out["joints_all"].append(j)
+            out["vertices"].append(np.asarray(o.vertices, np.float64) + shift)
             out["params"].append((p, shift))
             out["names"].append(f"{name}, f {f:.0f}")
     return {k: (v if k in ("names", "params") else np.asarray(v)) for k, v in out.items()}
