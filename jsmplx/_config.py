@@ -104,6 +104,8 @@ class FitConfig:
     # caps per stage (a safety net: stages stop when the loss stops changing, see ftol)
     maxiters: int = 200
     collision_maxiters: int = 60
+    # collision stages: colliding pairs detected every N L-BFGS iterations (a new block)
+    collision_every: int = 30
     # relative loss change over 5 iterations that ends a stage (floored at float resolution)
     ftol: float = 1e-3
     gtol: float = 1e-9
@@ -149,6 +151,11 @@ class FitConfig:
             raise ConfigError(f"{source}: num_pca_comps must be in 1..45, got {self.num_pca_comps}")
         if self.maxiters < 1:
             raise ConfigError(f"{source}: maxiters must be >= 1, got {self.maxiters}")
+        if self.collision_maxiters < 1 or self.collision_every < 1:
+            raise ConfigError(
+                f"{source}: collision_maxiters and collision_every must be >= 1, got "
+                f"{self.collision_maxiters} / {self.collision_every}"
+            )
         if not 1 <= self.sequence_stride <= self.sequence_window or self.sequence_window < 3:
             raise ConfigError(
                 f"{source}: sequence_window must be >= 3 and sequence_stride in 1..window, "

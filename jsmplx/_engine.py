@@ -82,6 +82,7 @@ class SMPLifyXEngine:
         self.fit_options = FitOptions(
             max_iters=cfg.maxiters,
             collision_iters=min(cfg.maxiters, cfg.collision_maxiters),
+            collision_every=cfg.collision_every,
             camera_iters=min(cfg.maxiters, FitOptions.camera_iters),
             use_collision=bool(cfg.interpenetration),
             flip_threshold=cfg.side_view_thsh,

@@ -520,6 +520,27 @@ def test_config_unknown_keys_warn_once_and_errors() -> None:
         config_from_dict({"use_pca": "maybe"}, "x.yaml")
 
 
+def test_config_collision_stage_keys_reach_the_fit_options() -> None:
+    """``collision_maxiters`` and ``collision_every`` (the converged collision stages of
+    benchmarks/RESULTS.md, "Collision stages run to convergence") set the engine's FitOptions;
+    the cap is still bounded by ``maxiters``; zero is refused with the file's name."""
+    from jsmplx._engine import make_engine
+    from jsmplx._pipeline import EngineOptions
+
+    keys = {"collision_every": "100", "collision_maxiters": 1000, "maxiters": 400,
+            "interpenetration": False}  # fmt: skip
+    cfg, _ = config_from_dict(keys, "x.yaml")
+    assert cfg.collision_every == 100 and cfg.collision_maxiters == 1000
+    opts = make_engine(EngineOptions(cfg, "neutral", None, None, 118, 1)).fit_options
+    assert (opts.collision_every, opts.collision_iters, opts.max_iters) == (100, 400, 400)
+    default = make_engine(EngineOptions(FitConfig(interpenetration=False), "neutral", None,
+                                        None, 118, 1)).fit_options  # fmt: skip
+    assert (default.collision_every, default.collision_iters) == (30, 60)
+    for key in ("collision_every", "collision_maxiters"):
+        with pytest.raises(ConfigError, match="x.yaml: collision_maxiters and collision_every"):
+            config_from_dict({key: 0}, "x.yaml")
+
+
 def test_config_file_errors(tmp_path: pathlib.Path) -> None:
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "none.yaml")

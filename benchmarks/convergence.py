@@ -1,0 +1,142 @@
+"""Collision stages run to convergence: accuracy and cost against the capped default.
+
+Issue 12 asks that every stage, the collision stages included, runs until its relative loss
+change is ≤ rtol, with the cap only a safety net. The default caps a collision stage at
+``FitOptions.collision_iters`` = 60 L-BFGS iterations, with colliding pairs detected every
+``collision_every`` = 30, and every person of the evaluation hits that cap. This script fits the
+same frames with other ``(collision_iters, collision_every)`` pairs, for example ``1000:100``
+(a cap that is never the usual stop, and one detection per 100 iterations), through the public
+:func:`jsmplx.fit` with the library's other defaults (8 hypotheses, 2 kept after stage 3):
+
+- issue 12's eight everyday poses (:data:`benchmarks.hypotheses.EVERYDAY_POSES`, 1000 px,
+  f = 5000 px), exact 2D and with 3 px noise and 10 % of the points dropped, fitted as one batch
+  of 16 persons, twice: the second call, with the program compiled, gives the time per person;
+- the fixed evaluation set (:func:`jsmplx.make_eval_set`, exact and noisy) and the hard poses
+  (:data:`benchmarks.hypotheses.HARD_POSES`), fitted as one batch.
+
+Reported: body PA-MPJPE (22 joints, mm) mean / median / max per set, the rows with a capped
+stage (any stage: the collision stages or the 200-iteration cap of the others), the mean
+L-BFGS iterations of the two collision stages, and seconds per person. Run it with the command
+line's two host devices (``JAX_NUM_CPU_DEVICES=2``) to measure what ``jsmplx fit`` does.
+
+    JAX_NUM_CPU_DEVICES=2 python -m benchmarks.convergence [--configs 60:30,1000:100]
+        [--frames N] [--no-write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import numpy as np
+
+import jsmplx
+from jsmplx import evaluate
+
+from ._common import append_results, command_line
+from .fit import demo_prior, procedural_model
+from .hypotheses import EVERYDAY_POSES, HARD_POSES, hard_frames
+
+
+def _stats(err: np.ndarray) -> str:
+    return f"{err.mean():.1f} / {np.median(err):.1f} / {err.max():.1f}"
+
+
+def _err(res: dict, joints: np.ndarray) -> np.ndarray:
+    nb = 22
+    return np.asarray(evaluate.pa_mpjpe(np.asarray(res["joints"])[:, :nb], joints[:, :nb])) * 1e3
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--configs", default="60:30,1000:100",
+                    help="comma-separated collision_iters:collision_every pairs")  # fmt: skip
+    ap.add_argument("--frames", type=int, default=24, help="frames of the evaluation set")
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+    configs = [tuple(int(x) for x in c.split(":")) for c in args.configs.split(",")]
+    t_start = time.perf_counter()
+
+    model, prior = procedural_model(), demo_prior()
+    ev = hard_frames(model, (5000.0,), EVERYDAY_POSES, 1000)
+    noise = jsmplx.NoiseOptions(pixel_sigma=3.0, drop=0.1, wrong=0.0)
+    noisy = jsmplx.corrupt_targets(ev["targets"], noise, np.random.default_rng(0))
+    n_ev = len(ev["targets"])
+    day = (np.concatenate([ev["targets"], noisy]), np.concatenate([ev["sizes"]] * 2),
+           np.concatenate([ev["focal"]] * 2), np.concatenate([ev["joints"]] * 2))  # fmt: skip
+    es = jsmplx.make_eval_set(args.frames, seed=0)
+    hard = hard_frames(model, (5000.0, 1000.0), HARD_POSES, 640)
+    parts = [("evaluation set, exact", es.targets_exact, es.image_sizes, es.focal_lengths,
+              es.joints),
+             ("evaluation set, noisy", es.targets_noisy, es.image_sizes, es.focal_lengths,
+              es.joints),
+             ("hard poses, exact", hard["targets"], hard["sizes"], hard["focal"],
+              hard["joints"])]  # fmt: skip
+    sizes = [len(p[1]) for p in parts]
+    rest = tuple(
+        np.concatenate([p[i][:, :22] if i == 4 else p[i] for p in parts]) for i in (1, 2, 3, 4)
+    )
+
+    rows, out = [], {}
+    for cap, every in configs:
+        opts = jsmplx.FitOptions(collision_iters=cap, collision_every=every)
+        label = f"cap {cap}, detection every {every}"
+        if (cap, every) == (60, 30):
+            label += " (default)"
+        times = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            res = jsmplx.fit(model, day[0], day[1], prior=prior, focal_lengths=day[2],
+                             options=opts, batch_size=len(day[0]))  # fmt: skip
+            np.asarray(res["joints"])
+            times.append(time.perf_counter() - t0)
+        e = _err(res, day[3])
+        coll = np.asarray(res["stage_steps"])[:, -2:].mean(0)
+        capped = np.asarray(res["stage_capped"]).any(1)
+        per = times[1] / len(day[0])
+        cells = [_stats(e[:n_ev]), f"{e[n_ev:].mean():.1f}",
+                 f"{int(capped.sum())} of {len(capped)}",
+                 f"{coll[0]:.0f} / {coll[1]:.0f}", f"{per:.3f}"]  # fmt: skip
+        res2 = jsmplx.fit(model, rest[0], rest[1], prior=prior, focal_lengths=rest[2],
+                          options=opts, batch_size=len(rest[0]))  # fmt: skip
+        e2 = _err(res2, rest[3])
+        cap2 = np.asarray(res2["stage_capped"]).any(1)
+        lo = 0
+        for n in sizes:
+            cells.append(f"{_stats(e2[lo : lo + n])} ({int(cap2[lo : lo + n].sum())})")
+            lo += n
+        rows.append(f"| {label} | " + " | ".join(cells) + " |")
+        print(rows[-1], flush=True)
+        out[(cap, every)] = {
+            "everyday_exact": float(e[:n_ev].mean()),
+            "everyday_noisy": float(e[n_ev:].mean()),
+            "s_per_person": per,
+        }
+    head = ("| collision stages | everyday exact: mean / median / max | everyday noisy: mean "
+            "| everyday rows capped | collision-stage iterations (stage 4 / 5) "
+            "| s / person (B = 16, compiled) | " + " | ".join(
+                f"{p[0]}: mean / median / max (rows capped)" for p in parts) + " |")  # fmt: skip
+    load = os.getloadavg()
+    body = (
+        f"Device {jax.devices()[0].platform} x{jax.device_count()}. Procedural body, demo "
+        "VPoser, float32, `jsmplx.fit` with the default options except the collision "
+        "stages' cap (`collision_iters`) and detection cadence (`collision_every`). Everyday: "
+        "issue 12's eight poses (1000 px, f = 5000 px), exact, and 3 px noise with 10 % of "
+        "the points dropped, one batch of 16, fitted twice (the time is the second, compiled "
+        f"call). Evaluation set: {args.frames} frames (seed 0), exact and noisy; hard poses: "
+        f"{sizes[2]} frames. Body PA-MPJPE (22 joints) in mm; a row is capped where any of "
+        "its stages stopped on its cap.\n\n" + head + "\n|---|" + "---|" * (5 + len(parts))
+        + "\n" + "\n".join(rows) + f"\n\nWall time {time.perf_counter() - t_start:.0f} s; "
+        f"load average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}.\n"
+    )  # fmt: skip
+    print(body)
+    if not args.no_write:
+        append_results("Collision stages run to convergence", body,
+                       command_line("convergence", argv))  # fmt: skip
+    return out
+
+
+if __name__ == "__main__":
+    main()
