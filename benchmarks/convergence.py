@@ -5,8 +5,10 @@ change is ≤ rtol, with the cap only a safety net. The default caps a collision
 ``FitOptions.collision_iters`` = 60 L-BFGS iterations, with colliding pairs detected every
 ``collision_every`` = 30, and every person of the evaluation hits that cap. This script fits the
 same frames with other ``(collision_iters, collision_every)`` pairs, for example ``1000:100``
-(a cap that is never the usual stop, and one detection per 100 iterations), through the public
-:func:`jsmplx.fit` with the library's other defaults (8 hypotheses, 2 kept after stage 3):
+(a cap that is never the usual stop, and one detection per 100 iterations), and optionally
+another number of hypotheses kept after the pruning stage (``60:30:4``; default 2 of 8),
+through the public :func:`jsmplx.fit` with the library's other defaults (8 hypotheses, pruned
+after stage 3):
 
 - issue 12's eight everyday poses (:data:`benchmarks.hypotheses.EVERYDAY_POSES`, 1000 px,
   f = 5000 px), exact 2D and with 3 px noise and 10 % of the points dropped, fitted as one batch
@@ -19,7 +21,7 @@ stage (any stage: the collision stages or the 200-iteration cap of the others), 
 L-BFGS iterations of the two collision stages, and seconds per person. Run it with the command
 line's two host devices (``JAX_NUM_CPU_DEVICES=2``) to measure what ``jsmplx fit`` does.
 
-    JAX_NUM_CPU_DEVICES=2 python -m benchmarks.convergence [--configs 60:30,1000:100]
+    JAX_NUM_CPU_DEVICES=2 python -m benchmarks.convergence [--configs 60:30,1000:100,60:30:4]
         [--frames N] [--no-write]
 """
 
@@ -52,11 +54,12 @@ def _err(res: dict, joints: np.ndarray) -> np.ndarray:
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", default="60:30,1000:100",
-                    help="comma-separated collision_iters:collision_every pairs")  # fmt: skip
+                    help="comma-separated collision_iters:collision_every[:keep] (keep: "
+                    "hypotheses kept after the pruning stage, default 2)")  # fmt: skip
     ap.add_argument("--frames", type=int, default=24, help="frames of the evaluation set")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
-    configs = [tuple(int(x) for x in c.split(":")) for c in args.configs.split(",")]
+    configs = [(*(int(x) for x in c.split(":")), 2)[:3] for c in args.configs.split(",")]
     t_start = time.perf_counter()
 
     model, prior = procedural_model(), demo_prior()
@@ -80,10 +83,10 @@ def main(argv: list[str] | None = None) -> dict:
     )
 
     rows, out = [], {}
-    for cap, every in configs:
-        opts = jsmplx.FitOptions(collision_iters=cap, collision_every=every)
-        label = f"cap {cap}, detection every {every}"
-        if (cap, every) == (60, 30):
+    for cap, every, keep in configs:
+        opts = jsmplx.FitOptions(collision_iters=cap, collision_every=every, keep=keep)
+        label = f"cap {cap}, detection every {every}, keep {keep}"
+        if (cap, every, keep) == (60, 30, 2):
             label += " (default)"
         times = []
         for _ in range(2):
@@ -109,7 +112,7 @@ def main(argv: list[str] | None = None) -> dict:
             lo += n
         rows.append(f"| {label} | " + " | ".join(cells) + " |")
         print(rows[-1], flush=True)
-        out[(cap, every)] = {
+        out[(cap, every, keep)] = {
             "everyday_exact": float(e[:n_ev].mean()),
             "everyday_noisy": float(e[n_ev:].mean()),
             "s_per_person": per,
@@ -122,7 +125,8 @@ def main(argv: list[str] | None = None) -> dict:
     body = (
         f"Device {jax.devices()[0].platform} x{jax.device_count()}. Procedural body, demo "
         "VPoser, float32, `jsmplx.fit` with the default options except the collision "
-        "stages' cap (`collision_iters`) and detection cadence (`collision_every`). Everyday: "
+        "stages' cap (`collision_iters`), their detection cadence (`collision_every`) and the "
+        "hypotheses kept after pruning (`keep`). Everyday: "
         "issue 12's eight poses (1000 px, f = 5000 px), exact, and 3 px noise with 10 % of "
         "the points dropped, one batch of 16, fitted twice (the time is the second, compiled "
         f"call). Evaluation set: {args.frames} frames (seed 0), exact and noisy; hard poses: "
