@@ -80,6 +80,30 @@ def append_results(section: str, body: str, command: str) -> None:
         f.write(head + body.rstrip() + "\n")
 
 
+def body_error_mm(joints: Any, gt: Any) -> Any:
+    """Per-person body PA-MPJPE in mm: the first 22 joints (pelvis … wrists) of ``joints`` and
+    ``gt``, similarity-aligned (:func:`jsmplx.evaluate.pa_mpjpe`)."""
+    import numpy as np
+
+    from jsmplx import evaluate
+
+    nb = 22
+    pred, true = np.asarray(joints)[:, :nb], np.asarray(gt)[:, :nb]
+    return np.asarray(evaluate.pa_mpjpe(pred, true)) * 1000.0
+
+
+def report(section: str, body: str, module: str, argv: list[str] | None, write: bool,
+           t_start: float) -> None:  # fmt: skip
+    """Print ``body`` with the wall time since ``t_start`` and the load average, and append it
+    to RESULTS.md under ``section`` when ``write``."""
+    load = os.getloadavg()
+    body = (f"{body.rstrip()}\n\nWall time {time.perf_counter() - t_start:.0f} s; load "
+            f"average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}.\n")  # fmt: skip
+    print(body)
+    if write:
+        append_results(section, body, command_line(module, argv))
+
+
 def fit_options(iters: int | None = None, **kw: Any) -> Any:
     """:class:`jsmplx._fit.FitOptions` of a benchmark's iteration budget.
 

@@ -28,27 +28,20 @@ line's two host devices (``JAX_NUM_CPU_DEVICES=2``) to measure what ``jsmplx fit
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
 import jax
 import numpy as np
 
 import jsmplx
-from jsmplx import evaluate
 
-from ._common import append_results, command_line
+from ._common import body_error_mm, report
 from .fit import demo_prior, procedural_model
-from .hypotheses import EVERYDAY_POSES, HARD_POSES, hard_frames
+from .hypotheses import HARD_POSES, everyday_frames, hard_frames
 
 
 def _stats(err: np.ndarray) -> str:
     return f"{err.mean():.1f} / {np.median(err):.1f} / {err.max():.1f}"
-
-
-def _err(res: dict, joints: np.ndarray) -> np.ndarray:
-    nb = 22
-    return np.asarray(evaluate.pa_mpjpe(np.asarray(res["joints"])[:, :nb], joints[:, :nb])) * 1e3
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -63,9 +56,7 @@ def main(argv: list[str] | None = None) -> dict:
     t_start = time.perf_counter()
 
     model, prior = procedural_model(), demo_prior()
-    ev = hard_frames(model, (5000.0,), EVERYDAY_POSES, 1000)
-    noise = jsmplx.NoiseOptions(pixel_sigma=3.0, drop=0.1, wrong=0.0)
-    noisy = jsmplx.corrupt_targets(ev["targets"], noise, np.random.default_rng(0))
+    ev, noisy = everyday_frames(model)
     n_ev = len(ev["targets"])
     day = (np.concatenate([ev["targets"], noisy]), np.concatenate([ev["sizes"]] * 2),
            np.concatenate([ev["focal"]] * 2), np.concatenate([ev["joints"]] * 2))  # fmt: skip
@@ -95,7 +86,7 @@ def main(argv: list[str] | None = None) -> dict:
                              options=opts, batch_size=len(day[0]))  # fmt: skip
             np.asarray(res["joints"])
             times.append(time.perf_counter() - t0)
-        e = _err(res, day[3])
+        e = body_error_mm(res["joints"], day[3])
         coll = np.asarray(res["stage_steps"])[:, -2:].mean(0)
         capped = np.asarray(res["stage_capped"]).any(1)
         per = times[1] / len(day[0])
@@ -104,7 +95,7 @@ def main(argv: list[str] | None = None) -> dict:
                  f"{coll[0]:.0f} / {coll[1]:.0f}", f"{per:.3f}"]  # fmt: skip
         res2 = jsmplx.fit(model, rest[0], rest[1], prior=prior, focal_lengths=rest[2],
                           options=opts, batch_size=len(rest[0]))  # fmt: skip
-        e2 = _err(res2, rest[3])
+        e2 = body_error_mm(res2["joints"], rest[3])
         cap2 = np.asarray(res2["stage_capped"]).any(1)
         lo = 0
         for n in sizes:
@@ -121,7 +112,6 @@ def main(argv: list[str] | None = None) -> dict:
             "| everyday rows capped | collision-stage iterations (stage 4 / 5) "
             "| s / person (B = 16, compiled) | " + " | ".join(
                 f"{p[0]}: mean / median / max (rows capped)" for p in parts) + " |")  # fmt: skip
-    load = os.getloadavg()
     body = (
         f"Device {jax.devices()[0].platform} x{jax.device_count()}. Procedural body, demo "
         "VPoser, float32, `jsmplx.fit` with the default options except the collision "
@@ -132,13 +122,10 @@ def main(argv: list[str] | None = None) -> dict:
         f"call). Evaluation set: {args.frames} frames (seed 0), exact and noisy; hard poses: "
         f"{sizes[2]} frames. Body PA-MPJPE (22 joints) in mm; a row is capped where any of "
         "its stages stopped on its cap.\n\n" + head + "\n|---|" + "---|" * (5 + len(parts))
-        + "\n" + "\n".join(rows) + f"\n\nWall time {time.perf_counter() - t_start:.0f} s; "
-        f"load average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}.\n"
+        + "\n" + "\n".join(rows) + "\n"
     )  # fmt: skip
-    print(body)
-    if not args.no_write:
-        append_results("Collision stages run to convergence", body,
-                       command_line("convergence", argv))  # fmt: skip
+    report("Collision stages run to convergence", body, "convergence", argv,
+           not args.no_write, t_start)  # fmt: skip
     return out
 
 

@@ -319,6 +319,14 @@ def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts
     return "\n".join(lines)
 
 
+def everyday_frames(model: jsmplx.SMPLXModel) -> tuple[dict, np.ndarray]:
+    """The eight :data:`EVERYDAY_POSES` at 1000 x 1000 px and f = 5000 px (:func:`hard_frames`)
+    and their noisy targets: 3 px noise, 10 % of the points dropped, no outliers, seed 0."""
+    ev = hard_frames(model, (5000.0,), EVERYDAY_POSES, 1000)
+    noise = jsmplx.NoiseOptions(pixel_sigma=3.0, drop=0.1, wrong=0.0)
+    return ev, jsmplx.corrupt_targets(ev["targets"], noise, np.random.default_rng(0))
+
+
 def everyday(argv: list[str] | None, record: bool) -> None:
     """Issue 12's own measurement, reconstructed: the eight :data:`EVERYDAY_POSES` at
     1000 x 1000 px and f = 5000 px, exact 2D and with 3 px noise and 10 % of the points
@@ -327,9 +335,7 @@ def everyday(argv: list[str] | None, record: bool) -> None:
     median body reprojection error."""
     t_start = time.perf_counter()
     model, prior = procedural_model(), demo_prior()
-    ev = hard_frames(model, (5000.0,), EVERYDAY_POSES, 1000)
-    noise = jsmplx.NoiseOptions(pixel_sigma=3.0, drop=0.1, wrong=0.0)
-    noisy = jsmplx.corrupt_targets(ev["targets"], noise, np.random.default_rng(0))
+    ev, noisy = everyday_frames(model)
     sets = {
         "exact 2D": (ev["targets"], ev["sizes"], ev["focal"], ev["joints"]),
         "noisy 2D": (noisy, ev["sizes"], ev["focal"], ev["joints"]),

@@ -14,18 +14,16 @@ body PA-MPJPE (22 joints, mm), mean and per pose.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
 import jax
 import numpy as np
 
 import jsmplx
-from jsmplx import evaluate
 
-from ._common import append_results, command_line
+from ._common import body_error_mm, report
 from .fit import demo_prior, procedural_model
-from .hypotheses import EVERYDAY_POSES, hard_frames
+from .hypotheses import everyday_frames
 
 #: OpenPose BODY_25 points come first in the SMPLify-X targets (then 2 × 21 hand, 51 face)
 BODY_POINTS = 25
@@ -37,10 +35,8 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     model, prior = procedural_model(), demo_prior()
-    ev = hard_frames(model, (5000.0,), EVERYDAY_POSES, 1000)
+    ev, noisy = everyday_frames(model)
     exact = ev["targets"]
-    noise = jsmplx.NoiseOptions(pixel_sigma=3.0, drop=0.1, wrong=0.0)
-    noisy = jsmplx.corrupt_targets(exact, noise, np.random.default_rng(0))
     body = exact.copy()
     body[:, :BODY_POINTS] = noisy[:, :BODY_POINTS]
     rest = exact.copy()
@@ -51,7 +47,7 @@ def main(argv: list[str] | None = None) -> dict:
     targets = np.concatenate([v for _, v in variants])
     sizes = np.concatenate([ev["sizes"]] * len(variants))
     focal = np.concatenate([ev["focal"]] * len(variants))
-    gt = np.concatenate([ev["joints"][:, :22]] * len(variants))
+    gt = np.concatenate([ev["joints"]] * len(variants))
     poses = [name.split(",")[0] for name in ev["names"]]
     lines = ["| corruption | collision | mean (mm) | " + " | ".join(poses) + " |",
              "|---|---|---:|" + "---:|" * n]  # fmt: skip
@@ -60,28 +56,23 @@ def main(argv: list[str] | None = None) -> dict:
         opts = jsmplx.FitOptions(use_collision=use)
         res = jsmplx.fit(model, targets, sizes, prior=prior, focal_lengths=focal,
                          options=opts, batch_size=len(targets))  # fmt: skip
-        err = np.asarray(evaluate.pa_mpjpe(np.asarray(res["joints"])[:, :22], gt)) * 1000.0
+        err = body_error_mm(res["joints"], gt)
         for k, (name, _) in enumerate(variants):
             e = err[k * n : (k + 1) * n]
             out[(name, use)] = float(e.mean())
             lines.append(f"| {name} | {'on' if use else 'off'} | {e.mean():.1f} | "
                          + " | ".join(f"{x:.1f}" for x in e) + " |")  # fmt: skip
             print(lines[-1], flush=True)
-    load = os.getloadavg()
     text = (
         f"Device {jax.devices()[0].platform} x{jax.device_count()}. Issue 12's eight everyday "
         "poses rebuilt (1000 px, f = 5000 px), procedural body, demo VPoser, float32, "
         "`jsmplx.fit` with the default options (collision on, then off). The corruption is "
         "that of the noisy set (3 px, 10 % of the points dropped, seed 0), applied to all "
         "points, to the 25 body points only, or to the hands and face only. Body PA-MPJPE "
-        "(22 joints) in mm.\n\n" + "\n".join(lines) + f"\n\nWall time "
-        f"{time.perf_counter() - t_start:.0f} s; load average at the end {load[0]:.1f} / "
-        f"{load[1]:.1f} / {load[2]:.1f}.\n"
+        "(22 joints) in mm.\n\n" + "\n".join(lines) + "\n"
     )  # fmt: skip
-    print(text)
-    if not args.no_write:
-        append_results("Noisy 2D: which points' noise costs the accuracy", text,
-                       command_line("noise_parts", argv))  # fmt: skip
+    report("Noisy 2D: which points' noise costs the accuracy", text, "noise_parts", argv,
+           not args.no_write, t_start)  # fmt: skip
     return out
 
 
