@@ -586,7 +586,14 @@ def test_ctrl_c_while_writing_finishes_the_person(
             os.kill(os.getpid(), signal.SIGINT)
 
     monkeypatch.setattr(_write, "write_png", png_then_sigint)
-    assert _fit(data, out, "-q") == 130
+    # Python's own SIGINT handler, as in a terminal: a test session started in the background
+    # (`make test &`) inherits an ignored SIGINT
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        code = _fit(data, out, "-q")
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert code == 130
     assert _persons_done(out) == {("good0", 0)}  # finished despite the signal, nothing more
     assert _write.outputs_exist(out, "good0", 0)
     assert list(_write.tmp_files(out)) == []

@@ -317,13 +317,19 @@ def test_serialised_fit_program_equals_the_traced_one(model, batch, tmp_path):
     serialises its program on first use and later processes deserialise it instead of tracing
     (:mod:`jsmplx._export`). The oracle is the traced program: results must be bit-for-bit
     equal, written from a fresh export and from the file read back (the in-process copy
-    dropped); a corrupt file is replaced, not trusted; other options get another file."""
+    dropped); a corrupt file is replaced, not trusted; other options get another file. As in
+    the command line, JAX's persistent compilation cache is on beside the export folder (the
+    program read back compiles from it)."""
+    from jax.experimental.compilation_cache import compilation_cache
+
     from jsmplx import _export
 
     kw = dict(prior=BodyPrior(kind="l2"), options=OPTS)
     sizes = np.tile([1000.0, 800.0], (2, 1))
     ref = fit(model, batch[:2], sizes, **kw)
     try:
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path / "xla"))
+        compilation_cache.reset_cache()
         _export.set_cache_dir(tmp_path)
         _export._LOADED.clear()  # an earlier test of this process may have loaded it
         first = fit(model, batch[:2], sizes, **kw)
@@ -340,6 +346,8 @@ def test_serialised_fit_program_equals_the_traced_one(model, batch, tmp_path):
     finally:
         _export.set_cache_dir(None)
         _export._LOADED.clear()
+        jax.config.update("jax_compilation_cache_dir", None)
+        compilation_cache.reset_cache()
     for out in (first, again, repaired):
         for key in ("joints", "var_body", "loss", "hypothesis", "stage_steps"):
             np.testing.assert_array_equal(out[key], ref[key], err_msg=key)

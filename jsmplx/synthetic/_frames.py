@@ -131,7 +131,7 @@ def make_frames(
     render: bool = True,
     prefix: str = "synth_",
     model_file: str | pathlib.Path | None = None,
-    jit_forward: bool = False,
+    jit_forward: bool = True,
 ) -> list[Frame]:
     """``n`` synthetic frames with ground truth (see the module docstring).
 
@@ -145,8 +145,10 @@ def make_frames(
     (165), ``joints`` (P, 144, 3) and ``vertices`` in camera coordinates, ``keypoints`` (P, 137,
     3) exact projections in OpenPose order with visibility, ``focal_length``,
     ``camera_center``, ``camera_rotation``, ``camera_translation`` and ``image_size``.
-    ``jit_forward`` compiles the body model's forward pass once (worth it from a few dozen
-    frames on; by default it runs op by op).
+    ``jit_forward`` (default) compiles the body model's forward pass once; ``False`` runs it
+    op by op, which on the official-size body costs 12 s for the first frame against 4 s
+    compiled (2-core CPU, one frame, a fresh process), and gives the same bodies within float32
+    round-off (2e-6 m).
     """
     import jax.numpy as jnp
 
