@@ -10,12 +10,15 @@ fitted persons), ``FAKE_FAIL_FRAME`` (fit_batch raises for a batch holding that 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
 import pickle
+import signal
 import subprocess
 import sys
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -138,6 +141,19 @@ def write_fake_frames(
         gt = data_folder / "ground_truth" / stem
         gt.mkdir(parents=True, exist_ok=True)
         np.savez(gt / "000.npz", joints_3d=rng.normal(size=(127, 3)), vertices=s.vertices)
+
+
+@contextlib.contextmanager
+def terminal_sigint() -> Iterator[None]:
+    """Python's own SIGINT handler while the block runs, as in a terminal: a real SIGINT sent to
+    this process then raises ``KeyboardInterrupt``, and children started in the block get the
+    default SIGINT (``exec`` resets a handled signal). A test session started in the background
+    (``make test &``) inherits an ignored SIGINT, which would otherwise pass to both."""
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 @pytest.fixture(autouse=True)
@@ -572,8 +588,6 @@ def test_interrupt_during_write_leaves_no_partial_files(
 def test_ctrl_c_while_writing_finishes_the_person(
     tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import signal
-
     data, out = tmp_path / "data", tmp_path / "out"
     _good_folder(data, 2)
     real_png = _write.write_png
@@ -586,14 +600,8 @@ def test_ctrl_c_while_writing_finishes_the_person(
             os.kill(os.getpid(), signal.SIGINT)
 
     monkeypatch.setattr(_write, "write_png", png_then_sigint)
-    # Python's own SIGINT handler, as in a terminal: a test session started in the background
-    # (`make test &`) inherits an ignored SIGINT
-    old = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        code = _fit(data, out, "-q")
-    finally:
-        signal.signal(signal.SIGINT, old)
-    assert code == 130
+    with terminal_sigint():
+        assert _fit(data, out, "-q") == 130
     assert _persons_done(out) == {("good0", 0)}  # finished despite the signal, nothing more
     assert _write.outputs_exist(out, "good0", 0)
     assert list(_write.tmp_files(out)) == []

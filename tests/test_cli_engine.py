@@ -19,7 +19,6 @@ other fingerprint parts (model file, checkpoint, image size, old markers).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import pathlib
@@ -29,13 +28,13 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 import trimesh
 from PIL import Image
+from test_cli import terminal_sigint
 
 import jsmplx
 from jsmplx import _write
@@ -96,18 +95,6 @@ def _jsmplx(args: list[str], env: dict[str, str], log: pathlib.Path) -> subproce
     cmd = [sys.executable, "-m", "jsmplx", *args]
     with open(log, "wb") as fh:  # a file, not a pipe: the compile log is long
         return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT)
-
-
-@contextlib.contextmanager
-def _terminal_sigint() -> Iterator[None]:
-    """SIGINT handled in this process while the block runs, so the children it starts get the
-    default SIGINT, as from a terminal. A test session started in the background
-    (``make test &``) inherits an ignored SIGINT, which ``exec`` would pass on to them."""
-    old = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old)
 
 
 def _run(args: list[str], env: dict[str, str], out: pathlib.Path, name: str) -> dict[str, Any]:
@@ -182,7 +169,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     rec["edited"] = _run(fit, env, out, "edited")
     rec["entries_edited"] = _cache_entries(env)
     focal = [*fit, "--focal-length", "4000"]
-    with _terminal_sigint():
+    with terminal_sigint():
         rec["interrupted"] = _interrupt_after_first_batch(focal, env, out)
     rec["resumed"] = _run(focal, env, out, "resumed")
     rec["entries_resumed"] = _cache_entries(env)

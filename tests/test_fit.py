@@ -327,6 +327,7 @@ def test_serialised_fit_program_equals_the_traced_one(model, batch, tmp_path):
     kw = dict(prior=BodyPrior(kind="l2"), options=OPTS)
     sizes = np.tile([1000.0, 800.0], (2, 1))
     ref = fit(model, batch[:2], sizes, **kw)
+    old_cache = jax.config.jax_compilation_cache_dir
     try:
         jax.config.update("jax_compilation_cache_dir", str(tmp_path / "xla"))
         compilation_cache.reset_cache()
@@ -346,7 +347,7 @@ def test_serialised_fit_program_equals_the_traced_one(model, batch, tmp_path):
     finally:
         _export.set_cache_dir(None)
         _export._LOADED.clear()
-        jax.config.update("jax_compilation_cache_dir", None)
+        jax.config.update("jax_compilation_cache_dir", old_cache)
         compilation_cache.reset_cache()
     for out in (first, again, repaired):
         for key in ("joints", "var_body", "loss", "hypothesis", "stage_steps"):

@@ -146,9 +146,10 @@ def make_frames(
     3) exact projections in OpenPose order with visibility, ``focal_length``,
     ``camera_center``, ``camera_rotation``, ``camera_translation`` and ``image_size``.
     ``jit_forward`` (default) compiles the body model's forward pass once; ``False`` runs it
-    op by op, which on the official-size body costs 12 s for the first frame against 4 s
-    compiled (2-core CPU, one frame, a fresh process), and gives the same bodies within float32
-    round-off (2e-6 m).
+    op by op, which compiles each primitive on its own the first time: 8 frames of the
+    official-size body in a fresh process took 13.6 s against 4.5–5.2 s compiled
+    (``python -m benchmarks.synthetic --first-call``, 2-core CPU). Both give the same bodies
+    within float32 round-off (2e-6 m).
     """
     import jax.numpy as jnp
 
