@@ -13,6 +13,11 @@ load average at the start and end is recorded: the machine may be shared.
 
     python -m benchmarks.scale [--quick] [--frames 100,1000] [--batch-size 64] [--no-record]
     python -m benchmarks.scale --small-job 8
+    python -m benchmarks.scale --frames 192 --baseline-tree ../old --rounds 2
+
+``--baseline-tree PATH`` runs every size also with the ``jsmplx`` package of another source
+tree (for example a ``git worktree`` of an earlier commit), alternating with this tree for
+``--rounds`` rounds, each run with its own fresh cache: a paired, same-session comparison.
 """
 
 from __future__ import annotations
@@ -56,14 +61,24 @@ def write_base(folder: pathlib.Path, n: int, seed: int = 0) -> pathlib.Path:
 
 
 def run_fit(
-    data: pathlib.Path, out: pathlib.Path, cache: pathlib.Path, extra: list[str]
+    data: pathlib.Path,
+    out: pathlib.Path,
+    cache: pathlib.Path,
+    extra: list[str],
+    tree: pathlib.Path | None = None,
 ) -> dict[str, float]:
-    """One ``python -m jsmplx fit`` process: wall s, peak RSS (MiB) and its summary timing."""
+    """One ``python -m jsmplx fit`` process: wall s, peak RSS (MiB) and its summary timing.
+    ``tree``: the source tree whose ``jsmplx`` runs (put first on ``PYTHONPATH``); default the
+    installed one."""
     env = dict(os.environ, JSMPLX_CACHE=str(cache))
+    if tree is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(tree), env.get("PYTHONPATH", "")]).rstrip(
+            os.pathsep
+        )
     cmd = [sys.executable, "-m", "jsmplx", "fit", "--data-folder", str(data),
            "--output-folder", str(out), "--no-progress", "-q", *extra]  # fmt: skip
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, env=env)
+    proc = subprocess.Popen(cmd, env=env, cwd=tree)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
     proc.returncode = os.waitstatus_to_exitcode(status)
@@ -131,6 +146,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
     ap.add_argument("--small-job", type=int, default=None, metavar="N",
                     help="instead: N frames cold then warm (issue 14: 8)")  # fmt: skip
+    ap.add_argument("--baseline-tree", type=pathlib.Path, default=None, metavar="PATH",
+                    help="also run each size with this tree's jsmplx, alternating")  # fmt: skip
+    ap.add_argument("--rounds", type=int, default=1, help="runs per tree and size")
     args = ap.parse_args(argv)
     if args.small_job:
         small_job(args.small_job, argv, not args.no_record)
@@ -144,32 +162,44 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = pathlib.Path(tmp)
         base = write_base(root / "base", min(max(sizes), args.distinct))
+        trees: list[tuple[str, pathlib.Path | None]] = [("this tree", None)]
+        if args.baseline_tree is not None:
+            trees.append((f"baseline {args.baseline_tree.resolve()}", args.baseline_tree))
         for n in sizes:
             data = write_data(root / f"data{n}", n, base)
-            r = run_fit(data, root / f"out{n}", root / f"cache{n}", extra)
-            rows.append((n, r))
-            print(f"N={n}: {r['wall_s']:.1f} s wall, {r['wall_s'] / n:.3f} s/frame, "
-                  f"peak RSS {r['peak_rss_mib']:.0f} MiB", flush=True)  # fmt: skip
+            for k in range(args.rounds):
+                for name, tree in trees:
+                    tag = f"{n}_{k}_{len(rows)}"
+                    r = run_fit(data, root / f"out{tag}", root / f"cache{tag}", extra, tree)
+                    rows.append((n, dict(r, tree=name, round=k + 1)))
+                    print(f"N={n} {name} round {k + 1}: {r['wall_s']:.1f} s wall, "
+                          f"{r['wall_s'] / n:.3f} s/frame, peak RSS {r['peak_rss_mib']:.0f} MiB",
+                          flush=True)  # fmt: skip
     load1 = os.getloadavg()
+    paired = args.baseline_tree is not None
     table = [
-        "| frames | wall (s) | s/frame | frames/s | × original | fit (s) | engine init (s) | "
+        "| frames | "
+        + ("source tree | round | " if paired else "")
+        + "wall (s) | s/frame | frames/s | × original | fit (s) | engine init (s) | "
         "render + write (s) | peak RSS (MiB) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|" + ("---|---|" if paired else "") + "---|---|---|---|---|---|---|---|",
     ]
     for n, r in rows:
         spf = r["wall_s"] / n
+        who = f"{r['tree']} | {r['round']} | " if paired else ""
         table.append(
-            f"| {n} | {r['wall_s']:.1f} | {spf:.3f} | {1 / spf:.2f} | "
+            f"| {n} | {who}{r['wall_s']:.1f} | {spf:.3f} | {1 / spf:.2f} | "
             f"{ORIGINAL_S_PER_FRAME / spf:.0f}× | {r['fit_s']:.1f} | {r['engine_init_s']:.1f} | "
             f"{r['render_s'] + r['write_s']:.1f} | {r['peak_rss_mib']:.0f} |"
         )
-    (n0, r0), (n1, r1) = rows[0], rows[-1]
+    own = [(n, r) for n, r in rows if r.get("tree", "this tree") == "this tree"]
+    (n0, r0), (n1, r1) = own[0], own[-1]
     growth = (r1["peak_rss_mib"] - r0["peak_rss_mib"]) / max(n1 - n0, 1) * 1024
     body = (
         f"`jsmplx fit` end to end on synthetic single-person frames (procedural body, exact 2D "
         f"keypoints; {args.distinct} distinct frames repeated under new names), "
         f"options `{' '.join(extra)}`, the others at their defaults (default: VPoser demo "
-        "prior, collision stages, overlays and meshes written), a fresh compile cache per size "
+        "prior, collision stages, overlays and meshes written), a fresh compile cache per run "
         "(compilation included in the wall time). Peak RSS = ru_maxrss of the fit process. "
         "The command line writes each batch on a worker thread while it fits the next, so the "
         "fit and render + write columns overlap and add up to more than the wall time. "

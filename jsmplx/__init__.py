@@ -79,6 +79,10 @@ from ._pipeline import run_fit as run_fit
 from ._pipeline import run_render as run_render
 from ._pipeline import write_scene as write_scene
 from ._posegen import sample_body_poses as sample_body_poses
+from ._render import Raster as Raster
+from ._render import RasterCrop as RasterCrop
+from ._render import crop_raster as crop_raster
+from ._render import rasterize as rasterize
 from ._render import render_overlay as render_overlay
 from ._render import render_scene as render_scene
 from ._render import render_side_view as render_side_view
@@ -175,6 +179,8 @@ __all__ = [
     "EngineFactory",
     "EngineOptions",
     "FitEngine",
+    "Raster",
+    "RasterCrop",
     "PersonResult",
     "RunOptions",
     "RunSummary",
@@ -182,6 +188,8 @@ __all__ = [
     "run_render",
     "write_scene",
     "sample_body_poses",
+    "rasterize",
+    "crop_raster",
     "render_overlay",
     "render_scene",
     "render_side_view",

@@ -517,26 +517,42 @@ def _render_person(
     keypoints: np.ndarray | None,
     fitted_2d: np.ndarray | None,
     gender: str = "neutral",
-) -> tuple[np.ndarray, np.ndarray]:
-    from ._render import GENDER_COLORS, MESH_COLOR, render_overlay, render_side_view
+) -> tuple[np.ndarray, np.ndarray, Any]:
+    """The overlay and side view of one person, and the overlay's rasterisation cropped to the
+    person (:func:`jsmplx._render.crop_raster`), which the frame's scene picture reuses."""
+    from ._render import (
+        GENDER_COLORS,
+        MESH_COLOR,
+        crop_raster,
+        rasterize,
+        render_overlay,
+        render_side_view,
+    )
 
     color = GENDER_COLORS.get(str(gender).lower(), MESH_COLOR)
 
     if image is not None and (image.shape[1], image.shape[0]) != tuple(size):
         image = None  # the image changed size since the scan; keep the fit's frame
-    overlay = render_overlay(
-        image,
-        vertices_cam,
-        faces,
-        focal,
-        center,
-        size=size,
-        keypoints=keypoints,
-        fitted_2d=fitted_2d,
-        color=color,
-    )
+    ras = rasterize(vertices_cam, faces, focal, center, size)
+    overlay = render_overlay(image, vertices_cam, faces, focal, center, size=size,
+                             keypoints=keypoints, fitted_2d=fitted_2d, color=color,
+                             raster=ras)  # fmt: skip
+    crop = crop_raster(ras)
     side = render_side_view(vertices_cam, faces, focal, center, size, color=color)
-    return overlay, side
+    return overlay, side, crop
+
+
+@dataclass(frozen=True)
+class _ScenePart:
+    """What a frame's scene picture reuses of a person rendered by this run: its faces (the
+    mesh file need not be parsed), and the camera-frame vertices, camera ``(focal, centre,
+    (W, H))`` and cropped rasterisation of its overlay (used when the saved results give the
+    same vertices and camera, so the scene is the same as one drawn from files)."""
+
+    faces: np.ndarray
+    vertices: np.ndarray | None = None
+    camera: tuple[float, np.ndarray, tuple[int, int]] | None = None
+    crop: Any = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -719,15 +735,15 @@ def run_fit(
         dead: dict[str, str] = {}
         images = _ImageCache()
         k = num_targets(config.use_face_contour)
-        # faces of the persons written by this run, per frame, until its scene is drawn
-        scene_faces: dict[str, dict[int, np.ndarray]] = {}
+        # what the scene reuses of the persons written by this run, per frame, until it is drawn
+        scene_parts: dict[str, dict[int, _ScenePart]] = {}
 
         def person_done(row: PersonRow) -> None:
             # a writer task: Ctrl-C reaches the fitting thread, never the middle of a scene
             left[row.frame] -= 1
             if left[row.frame] == 0 and options.render:
                 t0 = time.perf_counter()
-                _scene_after_frame(out, row, images, log, scene_faces.pop(row.frame, None))
+                _scene_after_frame(out, row, images, log, scene_parts.pop(row.frame, None))
                 timing["render_s"] += time.perf_counter() - t0
             if left[row.frame] == 0 and progress is not None:
                 progress.update(1)
@@ -778,7 +794,7 @@ def run_fit(
                     continue
                 fp = fingerprint[row.frame, row.person]
                 if _write_one(options, row, res, out, images, timing, fail, log, fp,
-                              scene_faces):  # fmt: skip
+                              scene_parts):  # fmt: skip
                     summary.persons_fitted += 1
                     frame_fitted.add(row.frame)
                     summary.fitted.append(
@@ -887,15 +903,17 @@ def _write_one(
     fail: Callable[[Failure], None],
     log: Callable[[str], None],
     fingerprint: dict[str, str] | None = None,
-    scene_faces: dict[str, dict[int, np.ndarray]] | None = None,
+    scene_parts: dict[str, dict[int, _ScenePart]] | None = None,
 ) -> bool:
     """Render and write one person (its done-marker records ``fingerprint``); any error
-    becomes a failure (returns ``False``). A written person's faces go into ``scene_faces``
-    for the frame's scene picture."""
+    becomes a failure (returns ``False``). What the frame's scene picture can reuse of a
+    written person goes into ``scene_parts``."""
     try:
         d = result_to_dict(res, row, options)
         faces = np.asarray(res.faces, np.int64)
-        v_model = np.asarray(res.vertices, np.float64)
+        # the saved (float32) vertices, so that the scene, drawn from the saved results, can
+        # reuse this overlay's raster
+        v_model = np.asarray(d.get("vertices", _np(res.vertices)), np.float64).reshape(-1, 3)
         v_cam = mesh_vertices(v_model, d["camera_rotation"][0], d["camera_translation"][0])
         v_out = (
             v_cam
@@ -907,7 +925,7 @@ def _write_one(
                 options.mesh_convention,
             )
         )
-        overlay = side = None
+        overlay = side = crop = None
         if options.render:
             t0 = time.perf_counter()
             image = None
@@ -919,7 +937,7 @@ def _write_one(
                         f"warning: {row.image_path}: cannot load the image for the overlay "
                         f"({_one_line(err)}); grey background"
                     )
-            overlay, side = _render_person(
+            overlay, side, crop = _render_person(
                 v_cam,
                 faces,
                 d["focal_length"],
@@ -945,8 +963,12 @@ def _write_one(
             fingerprint=fingerprint,
         )
         timing["write_s"] += time.perf_counter() - t0
-        if scene_faces is not None and options.render:
-            scene_faces.setdefault(row.frame, {})[row.person] = faces
+        if scene_parts is not None and options.render:
+            camera = (float(d["focal_length"]), np.asarray(d["camera_center"], np.float64),
+                      (int(row.image_size[0]), int(row.image_size[1])))  # fmt: skip
+            scene_parts.setdefault(row.frame, {})[row.person] = _ScenePart(
+                faces, v_cam, camera, crop
+            )
         return True
     except KeyboardInterrupt:
         raise
@@ -1055,10 +1077,25 @@ def write_scene(
     vertices still come from the saved results, so the picture is the same as from files).
     Returns the path written, or ``None`` when the image has no saved person.
     """
+    parts = None if faces is None else {p: _ScenePart(f) for p, f in faces.items()}
+    return _write_scene(output_folder, image_stem, image, parts)
+
+
+def _write_scene(
+    output_folder: pathlib.Path,
+    image_stem: str,
+    image: np.ndarray | None = None,
+    parts: Mapping[int, _ScenePart] | None = None,
+) -> pathlib.Path | None:
+    """:func:`write_scene`, reusing what this run has of its persons (``parts``): their faces,
+    and their overlays' rasterisations where the saved vertices and camera are the ones the
+    overlay was drawn with (compared exactly), so the picture is the one drawn from files."""
     from ._render import render_scene
 
     out = pathlib.Path(output_folder)
     meshes = []
+    crops: list[Any] = []
+    known_cams: list[Any] = []
     cam: tuple[float, np.ndarray, tuple[int, int]] | None = None
     saved_image = ""
     for f in sorted((out / "results" / image_stem).glob("*.npz")):
@@ -1067,8 +1104,12 @@ def write_scene(
         obj = person_paths(out, image_stem, int(f.stem))["obj"]
         if not obj.is_file():
             continue
-        known = None if faces is None else faces.get(int(f.stem))
-        meshes.append(_camera_vertices_from_files(npz, obj, known))
+        part = None if parts is None else parts.get(int(f.stem))
+        v, fc = _camera_vertices_from_files(npz, obj, None if part is None else part.faces)
+        meshes.append((v, fc))
+        same = part is not None and part.vertices is not None and np.array_equal(part.vertices, v)
+        crops.append(part.crop if same and part is not None else None)
+        known_cams.append(part.camera if same and part is not None else None)
         if cam is None:
             w, h = (int(x) for x in npz["image_size"])
             cam = (float(npz["focal_length"]), np.asarray(npz["camera_center"]), (w, h))
@@ -1085,8 +1126,14 @@ def write_scene(
             image = None
     if image is not None and (image.shape[1], image.shape[0]) != size:
         image = None
+    # an overlay's rasterisation is reused only where it was drawn with this camera and size
+    for i, c in enumerate(known_cams):
+        if c is not None and not (
+            c[0] == focal and np.array_equal(c[1], center) and tuple(c[2]) == tuple(size)
+        ):
+            crops[i] = None
     path = scene_path(out, image_stem)
-    write_png(path, render_scene(image, meshes, focal, center, size))
+    write_png(path, render_scene(image, meshes, focal, center, size, crops=crops))
     return path
 
 
@@ -1095,7 +1142,7 @@ def _scene_after_frame(
     row: PersonRow,
     images: _ImageCache,
     log: Callable[[str], None],
-    faces: Mapping[int, np.ndarray] | None = None,
+    parts: Mapping[int, _ScenePart] | None = None,
 ) -> None:
     """The scene picture once the last person of ``row.frame`` is done; a problem is logged."""
     try:
@@ -1105,7 +1152,7 @@ def _scene_after_frame(
                 image = images.get(row.image_path)
             except Exception:  # noqa: BLE001 - reported with the person's overlay already
                 image = None
-        write_scene(out, row.frame, image, faces)
+        _write_scene(out, row.frame, image, parts)
     except KeyboardInterrupt:
         raise
     except Exception as err:  # noqa: BLE001 - a scene problem must not stop the run
@@ -1162,7 +1209,7 @@ def run_render(
                 except Exception:  # noqa: BLE001,S112 - try the next, then grey
                     continue
             fitted = npz.get("joints_2d")
-            overlay, side = _render_person(
+            overlay, side, _ = _render_person(
                 v_cam,
                 faces,
                 float(npz["focal_length"]),

@@ -18,12 +18,16 @@ area-weighted vertex normals and a light near the camera.
 from __future__ import annotations
 
 import pathlib
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 __all__ = [
     "Raster",
+    "RasterCrop",
+    "crop_raster",
     "project",
     "rasterize",
     "shade",
@@ -77,6 +81,52 @@ class Raster:
         return self.face >= 0
 
 
+@dataclass(frozen=True)
+class RasterCrop:
+    """A :class:`Raster` cut to the bounding box of its visible pixels: ``raster`` covers rows
+    ``row0 … row0 + h − 1`` and columns ``col0 … col0 + w − 1`` of the full image."""
+
+    row0: int
+    col0: int
+    raster: Raster
+
+
+def crop_raster(raster: Raster) -> RasterCrop | None:
+    """The part of ``raster`` inside the bounding box of its visible pixels (``None`` when
+    nothing is visible): what :func:`render_scene` needs of a person already rasterised."""
+    m = raster.mask
+    rows, cols = np.nonzero(m.any(1))[0], np.nonzero(m.any(0))[0]
+    if rows.size == 0:
+        return None
+    r = slice(rows[0], rows[-1] + 1)
+    c = slice(cols[0], cols[-1] + 1)
+    part = Raster(raster.depth[r, c].copy(), raster.face[r, c].copy(), raster.bary[r, c].copy())
+    return RasterCrop(int(rows[0]), int(cols[0]), part)
+
+
+def _composite(
+    crops: list[RasterCrop | None], face_starts: np.ndarray, shape: tuple[int, int]
+) -> Raster:
+    """One z-buffer from the meshes' own rasterisations: per pixel the nearest mesh wins (the
+    earlier one on an exact tie); its face index is offset by ``face_starts[i]``, the index of
+    the mesh's first face in the concatenated face list."""
+    h, w = shape
+    depth = np.full((h, w), np.inf)
+    face = np.full((h, w), -1, np.int64)
+    bary = np.zeros((h, w, 3))
+    for crop, start in zip(crops, face_starts, strict=True):
+        if crop is None:
+            continue
+        r = crop.raster
+        win = (slice(crop.row0, crop.row0 + r.depth.shape[0]),
+               slice(crop.col0, crop.col0 + r.depth.shape[1]))  # fmt: skip
+        near = r.depth < depth[win]
+        depth[win][near] = r.depth[near]
+        face[win][near] = r.face[near] + start
+        bary[win][near] = r.bary[near]
+    return Raster(depth, face, bary)
+
+
 def _focal_pair(focal: float | tuple[float, float] | np.ndarray) -> tuple[float, float]:
     f = np.broadcast_to(np.asarray(focal, np.float64).reshape(-1), (2,))
     return float(f[0]), float(f[1])
@@ -118,39 +168,42 @@ def rasterize(
     depth = np.full(h_img * w_img, np.inf)
     face_id = np.full(h_img * w_img, -1, np.int64)
     bary = np.zeros((h_img * w_img, 3))
-    faces = np.asarray(faces, np.int64).reshape(-1, 3)
-    if faces.shape[0] == 0 or w_img <= 0 or h_img <= 0:
+
+    def result() -> Raster:
         return Raster(
             depth.reshape(h_img, w_img),
             face_id.reshape(h_img, w_img),
             bary.reshape(h_img, w_img, 3),
         )
+
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    if faces.shape[0] == 0 or w_img <= 0 or h_img <= 0:
+        return result()
     uv, z = project(vertices, focal, center)
-    tu, tv, tz = uv[faces, 0], uv[faces, 1], z[faces]  # (F, 3) each
+    # per-corner columns (c = 0, 1, 2) as 1-D arrays: element-wise numpy on them is several
+    # times faster than reductions over a length-3 axis
+    fc = faces.T
+    u, v, zc = uv[:, 0], uv[:, 1], z
+    tu, tv, tz = u[fc], v[fc], zc[fc]  # (3, F) each
     with np.errstate(invalid="ignore"):
-        ok = np.all(tz > near, axis=1) & np.all(np.isfinite(uv[faces]).reshape(-1, 6), axis=1)
-        x0 = np.ceil(tu.min(1)).clip(0, w_img)
-        x1 = np.floor(tu.max(1)).clip(-1, w_img - 1)
-        y0 = np.ceil(tv.min(1)).clip(0, h_img)
-        y1 = np.floor(tv.max(1)).clip(-1, h_img - 1)
+        finite = np.isfinite(uv).all(1)
+        ok = (tz > near).all(0) & finite[fc].all(0)
+        x0 = np.ceil(np.minimum(np.minimum(tu[0], tu[1]), tu[2])).clip(0, w_img)
+        x1 = np.floor(np.maximum(np.maximum(tu[0], tu[1]), tu[2])).clip(-1, w_img - 1)
+        y0 = np.ceil(np.minimum(np.minimum(tv[0], tv[1]), tv[2])).clip(0, h_img)
+        y1 = np.floor(np.maximum(np.maximum(tv[0], tv[1]), tv[2])).clip(-1, h_img - 1)
     ok &= (x1 >= x0) & (y1 >= y0)
     # Edge functions: b_i = (A_i u + B_i v + C_i) / area2 for the edge opposite vertex i.
-    area2 = (tu[:, 1] - tu[:, 0]) * (tv[:, 2] - tv[:, 0]) - (tu[:, 2] - tu[:, 0]) * (
-        tv[:, 1] - tv[:, 0]
-    )
+    area2 = (tu[1] - tu[0]) * (tv[2] - tv[0]) - (tu[2] - tu[0]) * (tv[1] - tv[0])
     ok &= np.abs(area2) > 1e-12
     idx = np.nonzero(ok)[0]
     if idx.size == 0:
-        return Raster(
-            depth.reshape(h_img, w_img),
-            face_id.reshape(h_img, w_img),
-            bary.reshape(h_img, w_img, 3),
-        )
-    tu, tv, tz, area2 = tu[idx], tv[idx], tz[idx], area2[idx]
+        return result()
+    tu, tv, tz, area2 = tu[:, idx], tv[:, idx], tz[:, idx], area2[idx]
     j, k = [1, 2, 0], [2, 0, 1]
-    coef_a = (tv[:, j] - tv[:, k]) / area2[:, None]
-    coef_b = (tu[:, k] - tu[:, j]) / area2[:, None]
-    coef_c = (tu[:, j] * tv[:, k] - tu[:, k] * tv[:, j]) / area2[:, None]
+    coef_a = (tv[j] - tv[k]) / area2
+    coef_b = (tu[k] - tu[j]) / area2
+    coef_c = (tu[j] * tv[k] - tu[k] * tv[j]) / area2
     inv_z = 1.0 / tz
     eps = 1e-9
     # Scanline spans: for each triangle row y, b_i(x) = A_i x + K_i is affine in x, so the
@@ -161,20 +214,26 @@ def rasterize(
     row_y = fy0[row_face] + (
         np.arange(row_face.size) - np.repeat(np.cumsum(heights) - heights, heights)
     )
-    ra = coef_a[row_face]
-    rk = coef_b[row_face] * row_y[:, None] + coef_c[row_face]
+    ra = [np.repeat(coef_a[i], heights) for i in range(3)]
+    rk = [np.repeat(coef_b[i], heights) * row_y + np.repeat(coef_c[i], heights) for i in range(3)]
+    lo = np.full(row_face.size, -np.inf)
+    hi = np.full(row_face.size, np.inf)
+    flat_out = np.zeros(row_face.size, bool)
     with np.errstate(divide="ignore", invalid="ignore"):
-        bound = (-eps - rk) / ra
-    lo = np.where(ra > 0, bound, -np.inf).max(1)
-    hi = np.where(ra < 0, bound, np.inf).min(1)
-    flat_out = ((ra == 0) & (rk < -eps)).any(1)
-    xl = np.maximum(np.ceil(lo), x0[idx][row_face])
-    xr = np.minimum(np.floor(hi), x1[idx][row_face])
+        for a, kk in zip(ra, rk, strict=True):
+            bound = (-eps - kk) / a
+            np.maximum(lo, np.where(a > 0, bound, -np.inf), out=lo)
+            np.minimum(hi, np.where(a < 0, bound, np.inf), out=hi)
+            flat_out |= (a == 0) & (kk < -eps)
+    xl = np.maximum(np.ceil(lo), np.repeat(x0[idx], heights))
+    xr = np.minimum(np.floor(hi), np.repeat(x1[idx], heights))
     counts = np.where(flat_out, 0.0, np.clip(xr - xl + 1, 0, None)).astype(np.int64)
     xl = np.where(counts > 0, xl, 0).astype(np.int64)
     # Perspective-correct weights b_i / Z_i at the span start, and their step per pixel.
-    bz_start = (ra * xl[:, None] + rk) * inv_z[row_face]
-    bz_step = ra * inv_z[row_face]
+    row_iz = [np.repeat(inv_z[i], heights) for i in range(3)]
+    bz_start = [(ra[i] * xl + rk[i]) * row_iz[i] for i in range(3)]
+    bz_step = [ra[i] * row_iz[i] for i in range(3)]
+    del ra, rk, row_iz
     ends = np.cumsum(counts)
     start_row = 0
     n_rows = counts.size
@@ -184,34 +243,42 @@ def rasterize(
         n = counts[start_row:stop]
         total = int(n.sum())
         if total:
+            span = slice(start_row, stop)
+            dx = (np.arange(total) - np.repeat(ends[span] - n - base, n)).astype(np.float64)
             rows = np.repeat(np.arange(start_row, stop), n)
-            dx = np.arange(total) - np.repeat(ends[start_row:stop] - n - base, n)
-            bz = bz_start[rows] + bz_step[rows] * dx[:, None]
-            iz = bz.sum(1)
+            iz = (np.repeat(bz_start[0][span], n) + np.repeat(bz_step[0][span], n) * dx) + (
+                np.repeat(bz_start[1][span], n) + np.repeat(bz_step[1][span], n) * dx
+            )
+            iz += np.repeat(bz_start[2][span], n) + np.repeat(bz_step[2][span], n) * dx
             d = np.where(iz > 0, 1.0 / np.where(iz > 0, iz, 1.0), np.inf)
-            pix = row_y[rows] * w_img + xl[rows] + dx
+            pix = np.repeat(row_y[span] * w_img + xl[span], n) + dx.astype(np.int64)
             # Nearest candidate per pixel, against the depth buffer so far: after the
             # unbuffered minimum, a candidate wins iff its depth is the pixel's new minimum
             # (ties at shared edges pick either triangle; both are correct).
             before = depth[pix]
             np.minimum.at(depth, pix, d)
             win = np.nonzero((d == depth[pix]) & (d < before))[0]
-            pw = pix[win]
-            face_id[pw] = idx[row_face[rows[win]]]
-            bary[pw] = np.clip(bz[win] * d[win, None], 0.0, None)
+            pw, rw, dw, xw = pix[win], rows[win], d[win], dx[win]
+            face_id[pw] = idx[row_face[rw]]
+            bary[pw] = np.clip(
+                np.stack([bz_start[i][rw] + bz_step[i][rw] * xw for i in range(3)], -1)
+                * dw[:, None],
+                0.0,
+                None,
+            )
         start_row = stop
-    return Raster(
-        depth.reshape(h_img, w_img), face_id.reshape(h_img, w_img), bary.reshape(h_img, w_img, 3)
-    )
+    return result()
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals ``(V, 3)`` (zero-area faces contribute nothing)."""
     v = np.asarray(vertices, np.float64)
     fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    vn = np.zeros_like(v)
-    for c in range(3):
-        np.add.at(vn, faces[:, c], fn)
+    # sum over the faces at each vertex: one bincount over all (corner, axis) entries
+    # (np.add.at per corner is about 10x slower)
+    flat = (faces * 3)[:, :, None] + np.arange(3)  # (F, corner, axis) → index into vn.ravel()
+    weights = np.broadcast_to(fn[:, None, :], flat.shape)
+    vn = np.bincount(flat.ravel(), weights.ravel(), minlength=v.size).reshape(v.shape)
     norm = np.linalg.norm(vn, axis=1, keepdims=True)
     return vn / np.where(norm > 1e-20, norm, 1.0)
 
@@ -230,12 +297,23 @@ def shade(
     ``l`` the unit ``light_dir`` (camera frame, pointing from the surface to the light; the
     default is slightly above and right of the camera). Empty pixels are 0.
     """
-    faces = np.asarray(faces, np.int64).reshape(-1, 3)
     h, w = raster.face.shape
     out = np.zeros((h, w, 3))
     m = raster.mask
+    out[m] = _shade_visible(raster, vertices, faces, color, (light_dir, ambient))
+    return out
+
+
+def _shade_visible(
+    raster: Raster, vertices: np.ndarray, faces: np.ndarray, color: Any, light: Any = None
+) -> np.ndarray:
+    """:func:`shade` at the visible pixels of ``raster`` only: ``(raster.mask.sum(), 3)``;
+    ``light`` is ``(light_dir, ambient)``, :func:`shade`'s defaults when ``None``."""
+    light_dir, ambient = ((0.25, -0.45, -1.0), 0.3) if light is None else light
+    m = raster.mask
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
     if not m.any():
-        return out
+        return np.zeros((0, 3))
     vn = _vertex_normals(vertices, faces)
     fid = raster.face[m]
     n = np.einsum("pk,pkd->pd", raster.bary[m], vn[faces[fid]])
@@ -243,7 +321,15 @@ def shade(
     lvec = np.asarray(light_dir, np.float64)
     lvec = lvec / np.linalg.norm(lvec)
     inten = ambient + (1.0 - ambient) * np.abs(n @ lvec)
-    out[m] = inten[:, None] * np.asarray(color)[None, :]
+    return inten[:, None] * np.asarray(color)[None, :]
+
+
+def _blend(image: np.ndarray, m: np.ndarray, rgb: np.ndarray, alpha: float) -> np.ndarray:
+    """``image`` (uint8) with ``alpha·rgb + (1 − alpha)·image`` at the pixels ``m``; ``rgb``
+    ``(m.sum(), 3)`` in [0, 1]. The other pixels are copied unchanged."""
+    out = np.array(image, np.uint8, copy=True)
+    base = out[m].astype(np.float64) / 255.0
+    out[m] = np.clip(np.round((alpha * rgb + (1.0 - alpha) * base) * 255.0), 0, 255)
     return out
 
 
@@ -289,19 +375,44 @@ def draw_keypoints(
             rr, cc = draw.line(int(round(y0)), int(round(x0)), int(round(y1)), int(round(x1)))
             keep = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
             out[rr[keep], cc[keep]] = _ERROR_COLOR
-    for i in np.nonzero(use)[0]:
-        rr, cc = draw.disk((det[i, 1], det[i, 0]), r, shape=(h, w))
-        out[rr, cc] = DETECTED_COLOR
+    rr, cc = _disks(det[use, 1], det[use, 0], r, (h, w))
+    out[rr, cc] = DETECTED_COLOR
     if fit is not None:
-        for i in np.nonzero(use & np.isfinite(fit).all(1))[0]:
-            if np.abs(fit[i]).max() > 1e6:
-                continue
-            for dr in (0, 1):
-                rr, cc = draw.circle_perimeter(
-                    int(round(fit[i, 1])), int(round(fit[i, 0])), r + 1 + dr, shape=(h, w)
-                )
-                out[rr, cc] = FITTED_COLOR
+        ring = use & np.isfinite(fit).all(1)
+        ring[ring] = np.abs(fit[ring]).max(1) <= 1e6
+        rows = np.round(fit[ring, 1]).astype(np.int64)
+        cols = np.round(fit[ring, 0]).astype(np.int64)
+        for dr in (0, 1):
+            sr, sc = draw.circle_perimeter(0, 0, r + 1 + dr)
+            rr, cc = (rows[:, None] + sr).ravel(), (cols[:, None] + sc).ravel()
+            keep = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+            out[rr[keep], cc[keep]] = FITTED_COLOR
     return out
+
+
+def _disks(
+    rows: np.ndarray, cols: np.ndarray, radius: float, shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of discs of ``radius`` at the (sub-pixel) centres ``(rows, cols)``, clipped
+    to ``shape``: the pixels of ``skimage.draw.disk`` for each centre, all at once (pixel
+    ``(i, j)`` is inside when ``((i − r₀)/ρ)² + ((j − c₀)/ρ)² < 1``, tested, as scikit-image
+    does, in coordinates relative to the clipped corner of the disc's bounding box)."""
+    rows, cols = np.asarray(rows, np.float64), np.asarray(cols, np.float64)
+    if rows.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    h, w = shape
+    r0 = np.maximum(np.ceil(rows - radius).astype(np.int64), 0)
+    c0 = np.maximum(np.ceil(cols - radius).astype(np.int64), 0)
+    r1 = np.minimum(np.floor(rows + radius).astype(np.int64), h - 1)
+    c1 = np.minimum(np.floor(cols + radius).astype(np.int64), w - 1)
+    k = np.arange(int(np.ceil(2 * radius)) + 2, dtype=np.float64)
+    dr = (k[None, :] - (rows - r0)[:, None]) / radius  # (N, K) row offsets, relative
+    dc = (k[None, :] - (cols - c0)[:, None]) / radius
+    inside = dr[:, :, None] ** 2 + dc[:, None, :] ** 2 < 1
+    inside &= (r0[:, None] + k.astype(np.int64) <= r1[:, None])[:, :, None]
+    inside &= (c0[:, None] + k.astype(np.int64) <= c1[:, None])[:, None, :]
+    n, a, b = np.nonzero(inside)
+    return r0[n] + a, c0[n] + b
 
 
 def render_overlay(
@@ -315,6 +426,7 @@ def render_overlay(
     fitted_2d: np.ndarray | None = None,
     alpha: float = 0.8,
     color: tuple[float, float, float] = MESH_COLOR,
+    raster: Raster | None = None,
 ) -> np.ndarray:
     """The shaded mesh blended over ``image``, keypoints drawn: ``(H, W, 3)`` uint8.
 
@@ -322,19 +434,18 @@ def render_overlay(
     mid-grey background of ``size`` ``(W, H)``). Where the mesh is visible the result is
     ``alpha·shaded + (1 − alpha)·image``. ``keypoints`` / ``fitted_2d`` are passed to
     :func:`draw_keypoints` (only points with positive confidence are drawn). ``color`` is the
-    body's base colour (see :data:`GENDER_COLORS`).
+    body's base colour (see :data:`GENDER_COLORS`). ``raster``: the mesh's :func:`rasterize`
+    with this camera and image size when the caller has it (the command line keeps it for the
+    frame's scene picture); computed here when ``None``.
     """
     if image is None:
         if size is None:
             raise ValueError("render_overlay needs an image or a size")
         image = np.full((int(size[1]), int(size[0]), 3), 128, np.uint8)
     h, w = image.shape[:2]
-    ras = rasterize(vertices, faces, focal, center, (w, h))
-    rgb = shade(ras, vertices, faces, color=color)
-    base = image.astype(np.float64) / 255.0
-    m = ras.mask[..., None]
-    blended = np.where(m, alpha * rgb + (1.0 - alpha) * base, base)
-    out = np.clip(np.round(blended * 255.0), 0, 255).astype(np.uint8)
+    ras = rasterize(vertices, faces, focal, center, (w, h)) if raster is None else raster
+    m = ras.mask
+    out = _blend(image, m, _shade_visible(ras, vertices, faces, color), alpha)
     return draw_keypoints(out, keypoints, fitted_2d)
 
 
@@ -362,10 +473,12 @@ def render_side_view(
     same camera, on a plain background: ``(H, W, 3)`` uint8 of ``size`` ``(W, H)``."""
     v = rotate_about_vertical(vertices, degrees)
     ras = rasterize(v, faces, focal, center, size)
-    rgb = shade(ras, v, faces, color=color)
-    bg = np.broadcast_to(np.asarray(background, np.float64) / 255.0, rgb.shape)
-    out = np.where(ras.mask[..., None], rgb, bg)
-    return np.clip(np.round(out * 255.0), 0, 255).astype(np.uint8)
+    m = ras.mask
+    out = np.empty((*m.shape, 3), np.uint8)
+    out[...] = np.clip(np.round(np.asarray(background, np.float64)), 0, 255).astype(np.uint8)
+    rgb = _shade_visible(ras, v, faces, color)
+    out[m] = np.clip(np.round(rgb * 255.0), 0, 255)
+    return out
 
 
 def person_colors(n: int) -> np.ndarray:
@@ -387,6 +500,7 @@ def render_scene(
     size: tuple[int, int] | None = None,
     colors: np.ndarray | None = None,
     alpha: float = 0.8,
+    crops: Sequence[RasterCrop | None] | None = None,
 ) -> np.ndarray:
     """All persons of one image in one z-buffer, blended over ``image``: ``(H, W, 3)`` uint8.
 
@@ -394,13 +508,17 @@ def render_scene(
     (``focal``, ``center``). The meshes are concatenated (faces offset by the vertices before
     them) and rasterised once, so a nearer person hides a farther one pixel by pixel; each
     person is shaded as in :func:`render_overlay` in its own colour (:func:`person_colors`).
+
+    ``crops``: per mesh, its own rasterisation with this camera and image size when the caller
+    has it (:func:`crop_raster` of :func:`rasterize`; ``None`` for a mesh to rasterise here).
+    The z-buffer is then the per-pixel nearest of the persons' own buffers, the same as
+    rasterising all meshes at once up to which person wins an exact depth tie.
     """
     if image is None:
         if size is None:
             raise ValueError("render_scene needs an image or a size")
         image = np.full((int(size[1]), int(size[0]), 3), 128, np.uint8)
     h, w = image.shape[:2]
-    base = image.astype(np.float64) / 255.0
     if not meshes:
         return np.array(image, np.uint8, copy=True)
     verts, faces, owner = [], [], []
@@ -413,11 +531,18 @@ def render_scene(
         owner.append(np.full(f.shape[0], i))
         offset += v.shape[0]
     v_all, f_all, who = np.concatenate(verts), np.concatenate(faces), np.concatenate(owner)
-    ras = rasterize(v_all, f_all, focal, center, (w, h))
-    gray = shade(ras, v_all, f_all, color=(1.0, 1.0, 1.0))
-    cols = person_colors(len(meshes)) if colors is None else np.asarray(colors, np.float64)
+    if crops is None or len(crops) != len(meshes):
+        ras = rasterize(v_all, f_all, focal, center, (w, h))
+    else:
+        own = [
+            c
+            if c is not None
+            else crop_raster(rasterize(verts[i], meshes[i][1], focal, center, (w, h)))
+            for i, c in enumerate(crops)
+        ]
+        starts = np.cumsum([0] + [len(f) for f in faces[:-1]])
+        ras = _composite(own, starts, (h, w))
     m = ras.mask
-    rgb = np.zeros((h, w, 3))
-    rgb[m] = gray[m] * cols[who[ras.face[m]]]
-    blended = np.where(m[..., None], alpha * rgb + (1.0 - alpha) * base, base)
-    return np.clip(np.round(blended * 255.0), 0, 255).astype(np.uint8)
+    gray = _shade_visible(ras, v_all, f_all, (1.0, 1.0, 1.0))
+    cols = person_colors(len(meshes)) if colors is None else np.asarray(colors, np.float64)
+    return _blend(image, m, gray * cols[who[ras.face[m]]], alpha)

@@ -784,17 +784,26 @@ def test_procrustes_recovers_similarity() -> None:
     np.testing.assert_allclose(procrustes_align(pred, gt), gt, atol=1e-10)
 
 
-def test_real_openpose_photos_all_persons_and_scene(tmp_path: pathlib.Path) -> None:
+def test_real_openpose_photos_all_persons_and_scene(
+    tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # Real OpenPose output (tests/data/real_openpose): every person is fitted, the tiny negative
     # face confidences are repaired with a warning and counted, and each image gets one scene
-    # picture holding all its persons (z-buffered), also re-made by `jsmplx render`.
+    # picture holding all its persons (z-buffered), also re-made by `jsmplx render`. The
+    # scenes of the fit reuse the persons' overlay rasters: one rasterisation for each overlay
+    # and side view, none for the scenes.
+    from jsmplx import _render
     from jsmplx._pipeline import scene_path
     from jsmplx._render import load_image
 
+    calls = []
+    rasterize = _render.rasterize
+    monkeypatch.setattr(_render, "rasterize", lambda *a, **k: calls.append(1) or rasterize(*a, **k))
     data, out = HERE / "data" / "real_openpose", tmp_path / "out"
     assert run_main(["fit", "--data-folder", str(data), "--output-folder", str(out),
                      "--batch-size", "4", "--focal-length", "200", "--no-progress",
                      "-q"]) == 0  # fmt: skip
+    assert len(calls) == 2 * 5
     summary = json.loads((out / "summary.json").read_text())
     assert summary["persons"]["fitted"] == 5 and summary["failures"] == []
     assert summary["keypoint_repairs"]["negative_confidence"] == 14
@@ -850,3 +859,35 @@ def test_keypoint_format_flag_and_config_key(
     cfg.write_text("keypoint_format: coco99\n")
     assert main(["fit", "--config", str(cfg), "--data-folder", str(data)]) == 2
     assert "keypoint_format 'coco99' is not one of" in capsys.readouterr().err
+
+
+def test_scene_reuses_an_overlay_raster_only_for_the_saved_vertices(tmp_path: pathlib.Path) -> None:
+    # The fit's scene picture reuses each person's overlay raster when the saved results give
+    # the vertices and camera that overlay was drawn with; otherwise it rasterises the saved
+    # mesh. A deliberately wrong raster shows which path was taken.
+    from jsmplx._pipeline import _ScenePart, _write_scene, scene_path
+    from jsmplx._render import crop_raster, rasterize
+
+    s = trimesh.creation.icosphere(subdivisions=2, radius=0.4)
+    v = np.asarray(s.vertices) + [0.0, 0.0, 3.0]
+    faces = np.asarray(s.faces, np.int64)
+    f, c, size = 80.0, np.array([32.0, 24.0]), (64, 48)
+    paths = _write.person_paths(tmp_path, "im", 0)
+    paths["npz"].parent.mkdir(parents=True)
+    np.savez(paths["npz"], vertices=v, camera_rotation=np.eye(3), camera_translation=np.zeros(3),
+             image_size=np.array(size), focal_length=np.array(f), camera_center=c)  # fmt: skip
+    _write.write_mesh(paths["obj"], v, faces)
+
+    def scene(parts: dict | None) -> np.ndarray:
+        _write_scene(tmp_path, "im", None, parts)
+        return np.asarray(Image.open(scene_path(tmp_path, "im")))
+
+    from_files = scene(None)
+    shifted = crop_raster(rasterize(v + [0.3, 0.0, 0.0], faces, f, c, size))  # the wrong raster
+    cam = (f, c, size)
+    assert not np.array_equal(scene({0: _ScenePart(faces, v, cam, shifted)}), from_files)
+    np.testing.assert_array_equal(scene({0: _ScenePart(faces, v + 1e-9, cam, shifted)}), from_files)
+    other = (f * 1.01, c, size)
+    np.testing.assert_array_equal(scene({0: _ScenePart(faces, v, other, shifted)}), from_files)
+    right = crop_raster(rasterize(v, faces, f, c, size))
+    np.testing.assert_array_equal(scene({0: _ScenePart(faces, v, cam, right)}), from_files)

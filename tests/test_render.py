@@ -199,3 +199,35 @@ def test_scene_is_one_z_buffer_over_all_persons() -> None:
     m = only_a & ras_a.mask
     np.testing.assert_allclose(scene[m] / 255.0, own[m], atol=1 / 255 + 1e-9)
     assert R.person_colors(3).shape == (3, 3) and len({tuple(x) for x in R.person_colors(5)}) == 5
+
+
+def test_scene_from_the_persons_own_rasters_is_the_one_z_buffer() -> None:
+    # The command line draws a frame's scene from the rasters of its persons' overlays
+    # (cropped to each person) instead of rasterising all meshes again: the picture must be
+    # the one of rasterising them at once, bit for bit, also with a person out of view and a
+    # person left to be rasterised there (crop None).
+    v, faces = _scene()
+    nv = len(v) - 3
+    a = (v[:nv], faces[:-1])
+    b = (v[nv:], np.array([[0, 1, 2]]))
+    gone = (v[:nv] - [0.0, 0.0, 10.0], faces[:-1])  # behind the camera: not visible
+    f, c, size = 60.0, (23.7, 18.2), (48, 36)
+    bg = np.random.default_rng(2).integers(0, 255, (36, 48, 3), dtype=np.uint8)
+    meshes = [a, gone, b]
+    crops = [R.crop_raster(R.rasterize(*m, f, c, size)) for m in meshes]
+    assert crops[1] is None and crops[0] is not None
+    assert crops[0].raster.depth.shape < (36, 48)  # cropped to the person
+    want = R.render_scene(bg, meshes, f, c)
+    np.testing.assert_array_equal(R.render_scene(bg, meshes, f, c, crops=crops), want)
+    some = [crops[0], None, None]
+    np.testing.assert_array_equal(R.render_scene(bg, meshes, f, c, crops=some), want)
+    # a crop is placed where it was cut: its own overlay's pixels match the full raster
+    full = R.rasterize(*a, f, c, size)
+    r0, c0, part = crops[0].row0, crops[0].col0, crops[0].raster
+    h, w = part.depth.shape
+    np.testing.assert_array_equal(full.face[r0 : r0 + h, c0 : c0 + w], part.face)
+    assert (full.face >= 0).sum() == (part.face >= 0).sum()
+    # an overlay given the mesh's raster draws the picture it draws without it
+    np.testing.assert_array_equal(
+        R.render_overlay(bg, *a, f, c, raster=full), R.render_overlay(bg, *a, f, c)
+    )
