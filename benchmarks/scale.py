@@ -97,23 +97,31 @@ def run_fit(
     }
 
 
-def small_job(n: int, argv: list[str] | None, record: bool) -> None:
+def small_job(
+    n: int, argv: list[str] | None, record: bool, baseline_tree: pathlib.Path | None = None
+) -> None:
     """A user's small job: ``jsmplx fit`` of ``n`` frames with a fresh cache folder (cold:
     everything compiled), then the same command again (warm: programs from the cache). The
     baseline in the same run is the same pair with ``--cpu-devices 1`` (one XLA:CPU device, as
-    before the command line split the CPU into host devices)."""
+    before the command line split the CPU into host devices), or, with ``baseline_tree``, the
+    same pair with that source tree's ``jsmplx``."""
     from jsmplx import cpu_device_count
 
     load0 = os.getloadavg()
-    configs = [("--cpu-devices 1 (baseline)", ["--cpu-devices", "1"]),
-               (f"default ({cpu_device_count()} host devices)", [])]  # fmt: skip
+    default = f"default ({cpu_device_count()} host devices)"
+    configs: list[tuple[str, list[str], pathlib.Path | None]] = [
+        ("--cpu-devices 1 (baseline)", ["--cpu-devices", "1"], None),
+        (default, [], None),
+    ]
+    if baseline_tree is not None:
+        configs[0] = (f"baseline {baseline_tree.resolve()}, {default}", [], baseline_tree)
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         root = pathlib.Path(tmp)
         data = write_base(root / "data", n)
-        for c, (label, extra) in enumerate(configs):
+        for c, (label, extra, tree) in enumerate(configs):
             for k, kind in enumerate(("cold (fresh cache)", "warm (same cache)")):
-                r = run_fit(data, root / f"out{c}{k}", root / f"cache{c}", extra)
+                r = run_fit(data, root / f"out{c}{k}", root / f"cache{c}", extra, tree)
                 runs.append((f"{label}, {kind}", r))
                 print(f"{label}, {kind}: {r['wall_s']:.1f} s", flush=True)
     load1 = os.getloadavg()
@@ -125,9 +133,14 @@ def small_job(n: int, argv: list[str] | None, record: bool) -> None:
                     f"| {r['render_s'] + r['write_s']:.1f} | {rest:.1f} |")  # fmt: skip
     body = (
         f"`jsmplx fit` of {n} synthetic frames with the default options, as a user runs it: "
-        "first with an empty JSMPLX_CACHE folder, then again with the same folder; once with "
-        "one XLA:CPU device (baseline) and once with the default host devices. 'other' is "
-        "start-up (imports, scan) and exit. Load average (1 min) "
+        "first with an empty JSMPLX_CACHE folder, then again with the same folder; "
+        + (
+            "once with a baseline source tree and once with this one. 'other' is "
+            if baseline_tree is not None
+            else "once with one XLA:CPU device (baseline) and once with the default host "
+            "devices. 'other' is "
+        )
+        + "start-up (imports, scan) and exit. Load average (1 min) "
         f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end on {os.cpu_count()} cores: "
         "upper bounds when loaded.\n\n" + "\n".join(rows)
     )
@@ -151,7 +164,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--rounds", type=int, default=1, help="runs per tree and size")
     args = ap.parse_args(argv)
     if args.small_job:
-        small_job(args.small_job, argv, not args.no_record)
+        small_job(args.small_job, argv, not args.no_record, args.baseline_tree)
         return
     sizes = [int(s) for s in (args.frames or ("8,16" if args.quick else "100,1000")).split(",")]
     bs = args.batch_size or (8 if args.quick else 64)

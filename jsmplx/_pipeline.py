@@ -1167,7 +1167,7 @@ def run_render(
     progress: bool = True,
 ) -> int:
     """Re-render ``images/<image>/<person>/output.png`` and ``side.png`` from saved results,
-    then each image's ``scene.png`` (:func:`write_scene`).
+    and after each image's persons its ``scene.png`` (:func:`write_scene`).
 
     Reads ``results/<image>/<person>.npz`` (never unpickles) and the mesh from ``meshes/``;
     the background image is the path saved in the results, else
@@ -1187,64 +1187,80 @@ def run_render(
     n_ok = 0
     from tqdm import tqdm
 
-    for f in tqdm(
-        files, unit="person", desc="jsmplx render", disable=not progress or quiet, file=sys.stderr
-    ):
-        image_stem, person = f.parent.name, int(f.stem)
-        try:
-            with np.load(f, allow_pickle=False) as z:
-                npz = {k: z[k] for k in z.files}
-            obj = person_paths(out, image_stem, person)["obj"]
-            v_cam, faces = _camera_vertices_from_files(npz, obj)
-            w, h = (int(x) for x in npz["image_size"])
-            ipath = str(npz.get("image_path", ""))
-            candidates = [pathlib.Path(ipath)] if ipath else []
-            if image_stem in imgs:
-                candidates.insert(0, imgs[image_stem])
-            image = None
-            for c in candidates:
-                try:
-                    image = load_image(c)
-                    break
-                except Exception:  # noqa: BLE001,S112 - try the next, then grey
-                    continue
-            fitted = npz.get("joints_2d")
-            overlay, side, _ = _render_person(
-                v_cam,
-                faces,
-                float(npz["focal_length"]),
-                npz["camera_center"],
-                (w, h),
-                image,
-                npz.get("keypoints_2d"),
-                fitted,
-                str(npz.get("gender", "neutral")),
-            )
-            paths = person_paths(out, image_stem, person)
-            with _defer_interrupt():
-                write_png(paths["overlay"], overlay)
-                write_png(paths["side"], side)
-            n_ok += 1
-        except KeyboardInterrupt:
-            log("interrupted")
-            return EXIT_INTERRUPTED
-        except Exception as err:  # noqa: BLE001 - one bad result file does not stop the rest
-            log(f"{f}: cannot render ({_one_line(err)})")
-    for image_stem in sorted({f.parent.name for f in files}):
+    by_image: dict[str, list[pathlib.Path]] = {}
+    for f in files:
+        by_image.setdefault(f.parent.name, []).append(f)
+    bar = tqdm(total=len(files), unit="person", desc="jsmplx render",
+               disable=not progress or quiet, file=sys.stderr)  # fmt: skip
+    # image by image: each person's overlay and side view, then the image's scene, which
+    # reuses the persons' rasters (so only one image's rasters are held at a time)
+    for image_stem, group in by_image.items():
+        parts: dict[int, _ScenePart] = {}
+        loaded: dict[str, np.ndarray | None] = {}
+        for f in group:
+            person = int(f.stem)
+            try:
+                with np.load(f, allow_pickle=False) as z:
+                    npz = {k: z[k] for k in z.files}
+                obj = person_paths(out, image_stem, person)["obj"]
+                v_cam, faces = _camera_vertices_from_files(npz, obj)
+                w, h = (int(x) for x in npz["image_size"])
+                ipath = str(npz.get("image_path", ""))
+                candidates = [pathlib.Path(ipath)] if ipath else []
+                if image_stem in imgs:
+                    candidates.insert(0, imgs[image_stem])
+                image = None
+                for c in candidates:
+                    if str(c) not in loaded:
+                        try:
+                            loaded[str(c)] = load_image(c)
+                        except Exception:  # noqa: BLE001 - try the next, then grey
+                            loaded[str(c)] = None
+                    image = loaded[str(c)]
+                    if image is not None:
+                        break
+                focal, center = float(npz["focal_length"]), np.asarray(npz["camera_center"])
+                overlay, side, crop = _render_person(
+                    v_cam,
+                    faces,
+                    focal,
+                    center,
+                    (w, h),
+                    image,
+                    npz.get("keypoints_2d"),
+                    npz.get("joints_2d"),
+                    str(npz.get("gender", "neutral")),
+                )
+                paths = person_paths(out, image_stem, person)
+                with _defer_interrupt():
+                    write_png(paths["overlay"], overlay)
+                    write_png(paths["side"], side)
+                parts[person] = _ScenePart(faces, v_cam, (focal, center, (w, h)), crop)
+                n_ok += 1
+            except KeyboardInterrupt:
+                log("interrupted")
+                return EXIT_INTERRUPTED
+            except Exception as err:  # noqa: BLE001 - one bad result file does not stop the rest
+                log(f"{f}: cannot render ({_one_line(err)})")
+            bar.update(1)
         try:
             bg = None
             if image_stem in imgs:
-                try:
-                    bg = load_image(imgs[image_stem])
-                except Exception:  # noqa: BLE001 - grey background
-                    bg = None
+                key = str(imgs[image_stem])
+                if key not in loaded:
+                    try:
+                        loaded[key] = load_image(imgs[image_stem])
+                    except Exception:  # noqa: BLE001 - grey background
+                        loaded[key] = None
+                bg = loaded[key]
             with _defer_interrupt():
-                write_scene(out, image_stem, bg)
+                _write_scene(out, image_stem, bg, parts)
         except KeyboardInterrupt:
             log("interrupted")
             return EXIT_INTERRUPTED
         except Exception as err:  # noqa: BLE001 - one bad image does not stop the rest
             log(f"{scene_path(out, image_stem)}: cannot render the scene ({_one_line(err)})")
+    bar.close()
     log(f"rendered {n_ok} of {len(files)} persons")
     return EXIT_OK if n_ok else EXIT_NOTHING_FITTED
 

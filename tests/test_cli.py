@@ -790,8 +790,8 @@ def test_real_openpose_photos_all_persons_and_scene(
     # Real OpenPose output (tests/data/real_openpose): every person is fitted, the tiny negative
     # face confidences are repaired with a warning and counted, and each image gets one scene
     # picture holding all its persons (z-buffered), also re-made by `jsmplx render`. The
-    # scenes of the fit reuse the persons' overlay rasters: one rasterisation for each overlay
-    # and side view, none for the scenes.
+    # scenes of both commands reuse the persons' overlay rasters: one rasterisation for each
+    # overlay and side view, none for the scenes.
     from jsmplx import _render
     from jsmplx._pipeline import scene_path
     from jsmplx._render import load_image
@@ -827,8 +827,10 @@ def test_real_openpose_photos_all_persons_and_scene(
         assert scene.shape == overlay.shape
     first = np.asarray(Image.open(scene_path(out, "im1857")))
     scene_path(out, "im1857").unlink()
+    calls.clear()
     assert main(["render", "--results", str(out), "--data-folder", str(data), "-q"]) == 0
     np.testing.assert_array_equal(np.asarray(Image.open(scene_path(out, "im1857"))), first)
+    assert len(calls) == 2 * 5  # `jsmplx render` reuses the rasters for the scenes too
 
 
 def test_keypoint_format_flag_and_config_key(
