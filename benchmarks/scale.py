@@ -205,9 +205,15 @@ def main(argv: list[str] | None = None) -> None:
             f"{ORIGINAL_S_PER_FRAME / spf:.0f}× | {r['fit_s']:.1f} | {r['engine_init_s']:.1f} | "
             f"{r['render_s'] + r['write_s']:.1f} | {r['peak_rss_mib']:.0f} |"
         )
-    own = [(n, r) for n, r in rows if r.get("tree", "this tree") == "this tree"]
-    (n0, r0), (n1, r1) = own[0], own[-1]
-    growth = (r1["peak_rss_mib"] - r0["peak_rss_mib"]) / max(n1 - n0, 1) * 1024
+    # memory growth between the smallest and the largest size (this tree, first round)
+    own = {n: r for n, r in reversed(rows) if r.get("tree", "this tree") == "this tree"}
+    n0, n1 = min(own), max(own)
+    growth_text = (
+        f"Memory growth from {n0} to {n1} frames: "
+        f"{(own[n1]['peak_rss_mib'] - own[n0]['peak_rss_mib']) / (n1 - n0) * 1024:.1f} KiB/frame. "
+        if n1 > n0
+        else "One size only: no memory growth measured. "
+    )
     body = (
         f"`jsmplx fit` end to end on synthetic single-person frames (procedural body, exact 2D "
         f"keypoints; {args.distinct} distinct frames repeated under new names), "
@@ -216,8 +222,9 @@ def main(argv: list[str] | None = None) -> None:
         "(compilation included in the wall time). Peak RSS = ru_maxrss of the fit process. "
         "The command line writes each batch on a worker thread while it fits the next, so the "
         "fit and render + write columns overlap and add up to more than the wall time. "
-        f"Memory growth from {n0} to {n1} frames: {growth:.1f} KiB/frame. Baseline: the original "
-        f"SMPLify-X at {ORIGINAL_S_PER_FRAME} s/frame on this CPU. Load average (1/5/15 min) at "
+        + growth_text
+        + f"Baseline: the original SMPLify-X at {ORIGINAL_S_PER_FRAME} s/frame on this CPU. "
+        f"Load average (1/5/15 min) at "
         f"the start {load0[0]:.1f}/{load0[1]:.1f}/{load0[2]:.1f}, at the end "
         f"{load1[0]:.1f}/{load1[1]:.1f}/{load1[2]:.1f} on {os.cpu_count()} cores: with a "
         "loaded machine the times are upper bounds.\n\n" + "\n".join(table)
