@@ -7,12 +7,15 @@ down **+z**, x to the right, y **down** (OpenCV). A camera-frame point ``(X, Y, 
 the same coordinates as the OpenPose keypoints. Triangles with a vertex at ``Z <= near`` are
 dropped (no clipping).
 
-Rasterisation works per triangle bounding box: every candidate pixel of every box is generated
-at once with ``np.repeat``, tested with the triangle's edge functions (barycentric coordinates
-``b_i = (A_i u + B_i v + C_i) / 2·area``), and the nearest depth wins per pixel. Depth and
-barycentrics are perspective-correct (``1/Z`` is affine in screen space). Work is chunked so
-that memory stays bounded for large triangles. Shading is two-sided Lambert with smooth,
-area-weighted vertex normals and a light near the camera.
+Rasterisation works by scanline spans: for every pixel row of a triangle's bounding box, the
+triangle's edge functions (barycentric coordinates ``b_i = (A_i u + B_i v + C_i) / 2·area``,
+affine in ``u`` along the row) give the interval of covered pixel centres. The candidate
+pixels of all spans are generated at once with ``np.repeat`` and the nearest depth wins per
+pixel. Depth and barycentrics are perspective-correct (``1/Z`` is affine in screen space).
+Work is chunked so that memory stays bounded for large triangles. Shading is two-sided Lambert
+with smooth, area-weighted vertex normals and a light near the camera. A scene of several
+meshes can reuse each mesh's own rasterisation, cropped to where it is visible
+(:func:`crop_raster`): the scene's z-buffer is then their per-pixel nearest.
 """
 
 from __future__ import annotations
