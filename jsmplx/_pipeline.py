@@ -913,7 +913,8 @@ def _write_one(
         faces = np.asarray(res.faces, np.int64)
         # the saved (float32) vertices, so that the scene, drawn from the saved results, can
         # reuse this overlay's raster
-        v_model = np.asarray(d.get("vertices", _np(res.vertices)), np.float64).reshape(-1, 3)
+        saved = d["vertices"] if "vertices" in d else _np(res.vertices)
+        v_model = np.asarray(saved, np.float64).reshape(-1, 3)
         v_cam = mesh_vertices(v_model, d["camera_rotation"][0], d["camera_translation"][0])
         v_out = (
             v_cam
@@ -1095,7 +1096,6 @@ def _write_scene(
     out = pathlib.Path(output_folder)
     meshes = []
     crops: list[Any] = []
-    known_cams: list[Any] = []
     cam: tuple[float, np.ndarray, tuple[int, int]] | None = None
     saved_image = ""
     for f in sorted((out / "results" / image_stem).glob("*.npz")):
@@ -1107,13 +1107,18 @@ def _write_scene(
         part = None if parts is None else parts.get(int(f.stem))
         v, fc = _camera_vertices_from_files(npz, obj, None if part is None else part.faces)
         meshes.append((v, fc))
-        same = part is not None and part.vertices is not None and np.array_equal(part.vertices, v)
-        crops.append(part.crop if same and part is not None else None)
-        known_cams.append(part.camera if same and part is not None else None)
         if cam is None:
             w, h = (int(x) for x in npz["image_size"])
             cam = (float(npz["focal_length"]), np.asarray(npz["camera_center"]), (w, h))
             saved_image = str(npz.get("image_path", ""))
+        # an overlay's raster is reused where it was drawn from these vertices with this camera
+        crop = None
+        if part is not None and part.vertices is not None and part.camera is not None:
+            pf, pc, ps = part.camera
+            if (np.array_equal(part.vertices, v) and pf == cam[0]
+                    and np.array_equal(pc, cam[1]) and tuple(ps) == cam[2]):  # fmt: skip
+                crop = part.crop
+        crops.append(crop)
     if cam is None:
         return None
     focal, center, size = cam
@@ -1126,12 +1131,6 @@ def _write_scene(
             image = None
     if image is not None and (image.shape[1], image.shape[0]) != size:
         image = None
-    # an overlay's rasterisation is reused only where it was drawn with this camera and size
-    for i, c in enumerate(known_cams):
-        if c is not None and not (
-            c[0] == focal and np.array_equal(c[1], center) and tuple(c[2]) == tuple(size)
-        ):
-            crops[i] = None
     path = scene_path(out, image_stem)
     write_png(path, render_scene(image, meshes, focal, center, size, crops=crops))
     return path

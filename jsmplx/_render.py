@@ -61,6 +61,7 @@ FITTED_COLOR = (235, 40, 40)
 """Fitted (projected model) keypoints: red rings; a yellow line joins each pair."""
 
 _ERROR_COLOR = (250, 220, 40)
+_LIGHT = ((0.25, -0.45, -1.0), 0.3)  # shade's default light direction and ambient term
 _CHUNK = 2_000_000  # candidate pixels per chunk (~100 MB of temporaries at most)
 
 
@@ -291,8 +292,8 @@ def shade(
     vertices: np.ndarray,
     faces: np.ndarray,
     color: tuple[float, float, float] = MESH_COLOR,
-    light_dir: tuple[float, float, float] = (0.25, -0.45, -1.0),
-    ambient: float = 0.3,
+    light_dir: tuple[float, float, float] = _LIGHT[0],
+    ambient: float = _LIGHT[1],
 ) -> np.ndarray:
     """Two-sided Lambert shading of a :class:`Raster`: ``(H, W, 3)`` float in [0, 1].
 
@@ -312,7 +313,7 @@ def _shade_visible(
 ) -> np.ndarray:
     """:func:`shade` at the visible pixels of ``raster`` only: ``(raster.mask.sum(), 3)``;
     ``light`` is ``(light_dir, ambient)``, :func:`shade`'s defaults when ``None``."""
-    light_dir, ambient = ((0.25, -0.45, -1.0), 0.3) if light is None else light
+    light_dir, ambient = _LIGHT if light is None else light
     m = raster.mask
     faces = np.asarray(faces, np.int64).reshape(-1, 3)
     if not m.any():
@@ -534,7 +535,9 @@ def render_scene(
         owner.append(np.full(f.shape[0], i))
         offset += v.shape[0]
     v_all, f_all, who = np.concatenate(verts), np.concatenate(faces), np.concatenate(owner)
-    if crops is None or len(crops) != len(meshes):
+    if crops is not None and len(crops) != len(meshes):
+        raise ValueError(f"render_scene got {len(crops)} crops for {len(meshes)} meshes")
+    if crops is None:
         ras = rasterize(v_all, f_all, focal, center, (w, h))
     else:
         own = [

@@ -216,11 +216,14 @@ def test_scene_from_the_persons_own_rasters_is_the_one_z_buffer() -> None:
     meshes = [a, gone, b]
     crops = [R.crop_raster(R.rasterize(*m, f, c, size)) for m in meshes]
     assert crops[1] is None and crops[0] is not None
-    assert crops[0].raster.depth.shape < (36, 48)  # cropped to the person
+    ch, cw = crops[0].raster.depth.shape  # cropped to the person
+    assert ch <= 36 and cw <= 48 and ch * cw < 36 * 48
     want = R.render_scene(bg, meshes, f, c)
     np.testing.assert_array_equal(R.render_scene(bg, meshes, f, c, crops=crops), want)
     some = [crops[0], None, None]
     np.testing.assert_array_equal(R.render_scene(bg, meshes, f, c, crops=some), want)
+    with pytest.raises(ValueError, match="2 crops for 3 meshes"):
+        R.render_scene(bg, meshes, f, c, crops=crops[:2])
     # a crop is placed where it was cut: its own overlay's pixels match the full raster
     full = R.rasterize(*a, f, c, size)
     r0, c0, part = crops[0].row0, crops[0].col0, crops[0].raster
