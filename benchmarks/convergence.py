@@ -7,8 +7,9 @@ change is ≤ rtol, with the cap only a safety net. The default caps a collision
 same frames with other ``(collision_iters, collision_every)`` pairs, for example ``1000:100``
 (a cap that is never the usual stop, and one detection per 100 iterations), and optionally
 another number of hypotheses kept after the pruning stage (``60:30:4``; default 2 of 8),
-through the public :func:`jsmplx.fit` with the library's other defaults (8 hypotheses, pruned
-after stage 3):
+and optionally the stages from the 0-based stage N on solved in Jacobi-scaled variables
+(``60:30:2:p3``: :attr:`jsmplx.FitOptions.precondition` = 3, stages 4 and 5), through the public
+:func:`jsmplx.fit` with the library's other defaults (8 hypotheses, pruned after stage 3):
 
 - issue 12's eight everyday poses (:data:`benchmarks.hypotheses.EVERYDAY_POSES`, 1000 px,
   f = 5000 px), exact 2D and with 3 px noise and 10 % of the points dropped, fitted as one batch
@@ -21,7 +22,7 @@ stage (any stage: the collision stages or the 200-iteration cap of the others), 
 L-BFGS iterations of the two collision stages, and seconds per person. Run it with the command
 line's two host devices (``JAX_NUM_CPU_DEVICES=2``) to measure what ``jsmplx fit`` does.
 
-    JAX_NUM_CPU_DEVICES=2 python -m benchmarks.convergence [--configs 60:30,1000:100,60:30:4]
+    JAX_NUM_CPU_DEVICES=2 python -m benchmarks.convergence [--configs 60:30,1000:100,60:30:2:p3]
         [--frames N] [--no-write]
 """
 
@@ -47,12 +48,18 @@ def _stats(err: np.ndarray) -> str:
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", default="60:30,1000:100",
-                    help="comma-separated collision_iters:collision_every[:keep] (keep: "
-                    "hypotheses kept after the pruning stage, default 2)")  # fmt: skip
+                    help="comma-separated collision_iters:collision_every[:keep][:pN] "
+                    "(keep: hypotheses kept after the pruning stage, default 2; pN: diagonal "
+                    "scaling from the 0-based stage N, FitOptions.precondition)")  # fmt: skip
     ap.add_argument("--frames", type=int, default=24, help="frames of the evaluation set")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
-    configs = [(*(int(x) for x in c.split(":")), 2)[:3] for c in args.configs.split(",")]
+    configs = []
+    for c in args.configs.split(","):
+        fields = c.split(":")
+        pre = int(fields[-1][1:] or 0) if fields[-1].startswith("p") else None
+        nums = [int(x) for x in fields[: len(fields) - (pre is not None)]]
+        configs.append((*(nums + [2])[:3], pre))
     t_start = time.perf_counter()
 
     model, prior = procedural_model(), demo_prior()
@@ -74,10 +81,14 @@ def main(argv: list[str] | None = None) -> dict:
     )
 
     rows, out = [], {}
-    for cap, every, keep in configs:
-        opts = jsmplx.FitOptions(collision_iters=cap, collision_every=every, keep=keep)
+    default = jsmplx.FitOptions()
+    for cap, every, keep, pre in configs:
+        opts = jsmplx.FitOptions(collision_iters=cap, collision_every=every, keep=keep,
+                                 precondition=pre)  # fmt: skip
         label = f"cap {cap}, detection every {every}, keep {keep}"
-        if (cap, every, keep) == (60, 30, 2):
+        if pre is not None:
+            label += f", preconditioned from stage {pre + 1}"
+        if opts == default:
             label += " (default)"
         times = []
         for _ in range(2):
@@ -103,7 +114,7 @@ def main(argv: list[str] | None = None) -> dict:
             lo += n
         rows.append(f"| {label} | " + " | ".join(cells) + " |")
         print(rows[-1], flush=True)
-        out[(cap, every, keep)] = {
+        out[(cap, every, keep, pre)] = {
             "everyday_exact": float(e[:n_ev].mean()),
             "everyday_noisy": float(e[n_ev:].mean()),
             "s_per_person": per,
@@ -116,7 +127,8 @@ def main(argv: list[str] | None = None) -> dict:
         f"Device {jax.devices()[0].platform} x{jax.device_count()}. Procedural body, demo "
         "VPoser, float32, `jsmplx.fit` with the default options except the collision "
         "stages' cap (`collision_iters`), their detection cadence (`collision_every`) and the "
-        "hypotheses kept after pruning (`keep`). Everyday: "
+        "hypotheses kept after pruning (`keep`) and, where the row says so, the stages "
+        "solved in Jacobi-scaled variables (`precondition`). Everyday: "
         "issue 12's eight poses (1000 px, f = 5000 px), exact, and 3 px noise with 10 % of "
         "the points dropped, one batch of 16, fitted twice (the time is the second, compiled "
         f"call). Evaluation set: {args.frames} frames (seed 0), exact and noisy; hard poses: "

@@ -34,6 +34,7 @@ from ._fit import FitOptions as FitOptions
 from ._fit import FitResult as FitResult
 from ._fit import Hypotheses as Hypotheses
 from ._fit import SelfCollision as SelfCollision
+from ._fit import curvature_scale as curvature_scale
 from ._fit import fit as fit
 from ._fit import fit_persons as fit_persons
 from ._fit import fit_rows as fit_rows
@@ -143,6 +144,7 @@ __all__ = [
     "FitOptions",
     "FitResult",
     "SelfCollision",
+    "curvature_scale",
     "fit",
     "fit_rows",
     "initial_orientations",

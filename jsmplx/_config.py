@@ -109,6 +109,8 @@ class FitConfig:
     # relative loss change over 5 iterations that ends a stage (floored at float resolution)
     ftol: float = 1e-3
     gtol: float = 1e-9
+    # first stage (1-based) solved in Jacobi-scaled variables (FitOptions.precondition); 0: none
+    precondition_from: int = 0
     # Multi-hypothesis search (starting points per person, kept after the first stage).
     hypotheses: int = 8
     hypotheses_keep: int = 2
@@ -161,6 +163,9 @@ class FitConfig:
                 f"{source}: sequence_window must be >= 3 and sequence_stride in 1..window, "
                 f"got {self.sequence_window} / {self.sequence_stride}"
             )
+        if not 0 <= self.precondition_from <= n:
+            raise ConfigError(f"{source}: precondition_from must be in 0..{n} (0: off), got "
+                              f"{self.precondition_from}")  # fmt: skip
         if not 1 <= self.hypotheses <= 16:
             raise ConfigError(f"{source}: hypotheses must be in 1..16, got {self.hypotheses}")
         if self.hypotheses_keep < 1:

@@ -89,6 +89,7 @@ class SMPLifyXEngine:
             rtol=cfg.ftol,
             hypotheses=cfg.hypotheses,
             keep=min(cfg.hypotheses_keep, cfg.hypotheses),
+            precondition=cfg.precondition_from - 1 if cfg.precondition_from > 0 else None,
         )
         collision = None
         if cfg.interpenetration:

@@ -50,7 +50,7 @@ from ._objective import (
     without_face,
 )
 from ._rotations import matrix_to_axis_angle, rodrigues
-from ._solver import DEFAULT_METHOD, SolveStats, minimize
+from ._solver import DEFAULT_METHOD, SolveStats, _ravel, minimize
 
 __all__ = [
     "FitOptions",
@@ -97,6 +97,10 @@ class FitOptions:
       same objective, value and gradient, without posing the face landmarks. Like
       ``collision_start`` it must describe the schedule the options are used with (a schedule
       whose face weights are non-zero there would be fitted to placeholder landmarks).
+    - ``precondition``: the first annealing stage (0-based) from which each stage is solved in
+      Jacobi-scaled variables (:func:`curvature_scale`, computed at the stage's start; a
+      collision stage takes it from its objective without the collision term); ``None``: no
+      stage is scaled. The camera stage is never scaled.
     - ``collision_every``: detection cadence. Colliding pairs are detected every
       ``collision_every`` iterations and reused in between (the L-BFGS memory restarts at
       each detection); a collision stage ends after a block whose solve met the tolerance.
@@ -118,6 +122,7 @@ class FitOptions:
     keep: int = 2
     prune_after: int = 3
     chunk: int = 1
+    precondition: int | None = None
 
     def for_schedule(self, schedule: StageWeights) -> FitOptions:
         """These options with ``collision_start`` set to the first stage of ``schedule`` whose
@@ -399,9 +404,45 @@ def _zeros_variables(problem: FitProblem, dtype: Any) -> FitVariables:
 # --------------------------------------------------------------------------------------------
 
 
-def _solve(fn: Any, y: Any, args: Any, steps: int, opts: FitOptions) -> tuple[Any, SolveStats]:
+def _solve(
+    fn: Any, y: Any, args: Any, steps: int, opts: FitOptions, scale: Any = None
+) -> tuple[Any, SolveStats]:
     return minimize(fn, y, args, method=opts.method, max_steps=steps, history=opts.history,
-                    rtol=opts.rtol, window=opts.window)  # fmt: skip
+                    rtol=opts.rtol, window=opts.window, scale=scale)  # fmt: skip
+
+
+#: Variables whose curvature does not set their scale (:func:`curvature_scale`): the hand PCA
+#: coefficients (the stage objective is not convex in them) and the eye poses (no keypoint
+#: observes them).
+_UNSCALED = ("left_hand_pose", "right_hand_pose", "leye_pose", "reye_pose")
+
+
+def curvature_scale(fn: Callable[[FitVariables], Array], v: FitVariables) -> FitVariables:
+    """Diagonal preconditioner of one stage: ``s_i = sqrt(m / |H_ii|)`` with ``H_ii`` the exact
+    diagonal of the Hessian of ``fn`` at ``v`` (one Hessian-vector product per variable,
+    forward over reverse) and ``m`` the median of ``|H_ii|``. In ``z = y / s`` every variable
+    then has about the same curvature ``m`` (Jacobi scaling; the stage objective's diagonal
+    spans about seven orders of magnitude, from the camera translation to the expression).
+    :data:`_UNSCALED` variables keep ``s = 1``; a curvature below ``1e-6 m`` counts as
+    ``1e-6 m``."""
+    flat, unravel = _ravel(v)
+    grad = jax.grad(lambda x: fn(unravel(x)))
+    eye = jnp.eye(flat.shape[0], dtype=flat.dtype)
+    d = jnp.abs(jax.vmap(lambda e: jnp.vdot(e, jax.jvp(grad, (flat,), (e,))[1]))(eye))
+    names = {f.name: f.name in _UNSCALED for f in dataclasses.fields(v)}
+    mask = FitVariables(**{k: np.full(np.shape(getattr(v, k)), u) for k, u in names.items()})
+    fixed = np.concatenate([np.ravel(a) for a in jax.tree_util.tree_leaves(mask)])
+    d = jnp.where(jnp.isfinite(d), d, 0.0)
+    m = _masked_median(d, ~fixed)
+    m = jnp.where(m > 0, m, 1.0)
+    s = jnp.where(fixed, 1.0, jnp.sqrt(m / jnp.maximum(d, 1e-6 * m)))
+    return unravel(s.astype(flat.dtype))
+
+
+def _masked_median(x: Array, keep: np.ndarray) -> Array:
+    n = int(np.sum(keep))
+    srt = jnp.sort(jnp.where(keep, x, jnp.inf))
+    return 0.5 * (srt[(n - 1) // 2] + srt[n // 2])
 
 
 def _capped(st: SolveStats, steps: int) -> Array:
@@ -460,14 +501,20 @@ def _stage_range(
     if hi <= lo:
         return v, None
 
-    def plain(v, w, problem=problem):
+    def scale(v, w, problem, scaled):
+        if not scaled:
+            return None
+        return curvature_scale(lambda y: objective(y, data, w, problem)[0], v)
+
+    def plain(v, w, problem, scaled):
         fn = lambda y, args: objective(y, data, w, problem)  # noqa: E731
-        y, st = _solve(fn, v, None, opts.max_iters, opts)
+        y, st = _solve(fn, v, None, opts.max_iters, opts, scale(v, w, problem, scaled))
         capped = _capped(st, opts.max_iters)
         return y, (st.initial_value, st.value, st.num_steps, st.aux, jnp.zeros((), bool), capped)
 
-    def colliding(v, w):
+    def colliding(v, w, scaled):
         fn = lambda y, pm: objective(y, data, w, problem, True, pm)  # noqa: E731
+        sc = scale(v, w, problem, scaled)  # once per stage, from the objective without collision
         cap = opts.max_iters if opts.collision_iters is None else opts.collision_iters
         every = max(1, min(opts.collision_every, cap))
         blocks = -(-cap // every)
@@ -481,7 +528,7 @@ def _stage_range(
 
         def block(v):
             pm, overflow = detect(v)
-            y, st = _solve(fn, v, pm, every, opts)
+            y, st = _solve(fn, v, pm, every, opts, sc)
             return y, st, overflow
 
         # blocks run while the last one stopped on its budget (the stage has not converged
@@ -513,15 +560,18 @@ def _stage_range(
     # stages without collision: those whose face keypoints weigh 0 on the face-free problem
     # (the same objective, cheaper; one scan each, so the default schedule has one copy)
     free = min(max(opts.face_free_stages, lo), split)
-    if free > lo:
-        nf = without_face(problem)
-        v, o = jax.lax.scan(lambda v, w: plain(v, w, nf), v, sub(lo, free))
-        outs.append(o)
-    if split > free:
-        v, o = jax.lax.scan(plain, v, sub(free, split))
-        outs.append(o)
-    if split < hi:
-        v, o = jax.lax.scan(colliding, v, sub(split, hi))
+    nf = without_face(problem)
+    pre = hi if opts.precondition is None else min(max(opts.precondition, lo), hi)
+    cuts = sorted({lo, free, split, pre, hi})
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        scaled = a >= pre
+        if b <= free:
+            step = lambda v, w, s=scaled: plain(v, w, nf, s)  # noqa: E731
+        elif b <= split:
+            step = lambda v, w, s=scaled: plain(v, w, problem, s)  # noqa: E731
+        else:
+            step = lambda v, w, s=scaled: colliding(v, w, s)  # noqa: E731
+        v, o = jax.lax.scan(step, v, sub(a, b))
         outs.append(o)
     return v, jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *outs)
 

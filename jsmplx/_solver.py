@@ -701,6 +701,7 @@ def minimize(
     rtol: float = 1e-9,
     atol: float = 1e-9,
     window: int = 1,
+    scale: PyTree[Array] | None = None,
 ) -> tuple[PyTree[Array], SolveStats]:
     """Minimise ``fn(y, args)`` over a pytree ``y`` with a fixed iteration budget (one stage).
 
@@ -719,6 +720,11 @@ def minimize(
     gradient 2-norm ``≤ atol`` for jaxopt. The defaults suit the fit's losses (1e2–1e6) and
     poorly scaled variables: only the relative test normally fires.
 
+    ``scale``: optional positive scales, one per element of ``y`` (same structure): the solver
+    then works on ``z = y / scale`` (diagonal preconditioning, a change of variables: the
+    minimiser is the same, the path and the convergence speed are not; the gradient test is on
+    ``∇_z f = scale · ∇_y f``). ``None``: no scaling.
+
     ``history`` is the L-BFGS memory (unused by the dense ``optx_bfgs``). Returns the last
     accepted ``y`` (same structure and dtype as ``y0``) and :class:`SolveStats`. The default
     method is the benchmark winner (``benchmarks/solvers.py``): lowest loss after 30
@@ -728,9 +734,9 @@ def minimize(
     vectors use the default float type (float64 under ``jax_enable_x64``, where float32
     variables are then solved in float64).
 
-    Traced: ``y0``, ``args``. Static (recompile on change): ``fn``, ``method``, ``max_steps``,
-    ``max_evals``, ``history``, ``rtol``, ``atol``, ``window``. Safe under ``jax.jit`` and
-    ``jax.vmap``
+    Traced: ``y0``, ``args``, ``scale``. Static (recompile on change): ``fn``, ``method``,
+    ``max_steps``, ``max_evals``, ``history``, ``rtol``, ``atol``, ``window``. Safe under
+    ``jax.jit`` and ``jax.vmap``
     (a row that has stopped is frozen while the others run, so ``vmap`` equals per-row solves).
     """
     has_aux = _has_aux(fn, y0, args)
@@ -741,7 +747,14 @@ def minimize(
     # The solvers run on one flat vector: their vector algebra (two-loop recursion, line
     # search, tests) is then one array op instead of one per leaf, which keeps the compiled
     # program small; fn sees the original pytree.
-    y0, unravel = _ravel(y0_tree)
+    y0, unravel_y = _ravel(y0_tree)
+    if scale is None:
+        unravel = unravel_y
+    else:
+        s = _ravel(jtu.tree_map(lambda a, b: jnp.broadcast_to(a, jnp.shape(b)), scale, y0_tree))[0]
+        s = s.astype(y0.dtype)
+        y0 = y0 / s
+        unravel = lambda x: unravel_y(x * s)  # noqa: E731
     fn_aux: Callable = lambda x, a: fn_tree(unravel(x), a)  # noqa: E731
 
     if method == "jaxopt_lbfgs_zoom":

@@ -395,3 +395,58 @@ def test_serialised_program_falls_back_only_for_its_own_failures(
     assert traced_calls == []
     for key in ("joints", "var_body", "loss", "hypothesis"):
         np.testing.assert_array_equal(fallback[key], ref[key], err_msg=key)
+
+
+def test_curvature_scale_is_jacobi_scaling_of_the_stage_objective(model, batch):
+    """``curvature_scale``: ``sqrt(m / |H_ii|)`` with ``H_ii`` the Hessian diagonal of the stage
+    objective, here checked against central differences of its gradient, ``m`` the median of
+    the scaled variables' ``|H_ii|``; hands and eyes keep 1. Under ``vmap`` per row."""
+    from jsmplx._fit import _UNSCALED, curvature_scale
+    from jsmplx._solver import _ravel
+
+    problem = make_problem(model, BodyPrior(kind="l2"))
+    data, _ = prepare_frames(batch, np.tile([1000.0, 800.0], (3, 1)), dtype=np.float64)
+    rng = np.random.default_rng(5)
+    v = jsmplx.FitVariables(
+        transl=jnp.asarray([0.1, -0.2, 12.0]), global_orient=jnp.asarray([np.pi, 0.1, 0.0]),
+        body=jnp.asarray(rng.normal(size=63) * 0.1), betas=jnp.asarray(rng.normal(size=10)),
+        expression=jnp.asarray(rng.normal(size=10)), jaw_pose=jnp.asarray(rng.normal(size=3)),
+        leye_pose=jnp.zeros(3), reye_pose=jnp.zeros(3),
+        left_hand_pose=jnp.asarray(rng.normal(size=6)),
+        right_hand_pose=jnp.asarray(rng.normal(size=6)))  # fmt: skip
+    w = stage(default_schedule(jnp.float64), 4)
+    d0 = jax.tree_util.tree_map(lambda x: x[0], data)
+    f = lambda y, d=d0: objective(y, d, w, problem)[0]  # noqa: E731
+    flat, unravel = _ravel(v)
+    grad = jax.jit(jax.grad(lambda x: f(unravel(x))))
+    h = 1e-5
+    eye = np.eye(flat.shape[0])
+    hii = np.array([(grad(flat + h * e) - grad(flat - h * e))[i] / (2 * h)
+                    for i, e in enumerate(eye)])  # fmt: skip
+    fixed = np.concatenate([np.full(getattr(v, k.name).size, k.name in _UNSCALED)
+                            for k in dataclasses.fields(v)])  # fmt: skip
+    m = np.median(np.abs(hii[~fixed]))
+    expect = np.where(fixed, 1.0, np.sqrt(m / np.maximum(np.abs(hii), 1e-6 * m)))
+    scale = jax.jit(lambda y, d: curvature_scale(lambda q: f(q, d), y))
+    got = _ravel(scale(v, d0))[0]
+    np.testing.assert_allclose(got, expect, rtol=1e-4)
+    assert np.ptp(np.log10(expect[~fixed])) > 2  # the objective is badly scaled
+    # per row under vmap: row 0 of the batch is the call above
+    rows = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), v)
+    batched = jax.jit(jax.vmap(scale))(rows, data)
+    np.testing.assert_allclose(_ravel(jax.tree_util.tree_map(lambda x: x[0], batched))[0],
+                               got, rtol=1e-12)  # fmt: skip
+
+
+def test_preconditioned_stages_from_the_pruning_stage(batched_result):
+    """``FitOptions(precondition=3)``: stages 1–3 are the unscaled ones (the same losses up to
+    round-off), stages 4–5 run in scaled variables (other iterates), no stage increases its
+    loss, and the scaled stages end lower than the unscaled ones at this small budget."""
+    problem, data, orient, ref = batched_result
+    res = fit_rows(problem, default_schedule(), data, orient,
+                   dataclasses.replace(OPTS, precondition=3))  # fmt: skip
+    a, b = np.asarray(res.stage_losses), np.asarray(ref.stage_losses)
+    np.testing.assert_allclose(a[:, :4], b[:, :4], rtol=1e-9)  # camera + stages 1-3
+    assert np.all(a <= np.asarray(res.stage_start) * (1 + 1e-6))
+    assert np.all(np.isfinite(a))
+    assert np.all(a[:, -1] < b[:, -1]), (a[:, -1], b[:, -1])

@@ -541,6 +541,21 @@ def test_config_collision_stage_keys_reach_the_fit_options() -> None:
             config_from_dict({key: 0}, "x.yaml")
 
 
+def test_config_precondition_from_reaches_the_fit_options() -> None:
+    """``precondition_from`` (1-based stage, 0 off) becomes ``FitOptions.precondition``
+    (0-based, None off); a stage past the schedule is refused with the file's name."""
+    from jsmplx._engine import make_engine
+    from jsmplx._pipeline import EngineOptions
+
+    for value, expect in ((4, 3), (1, 0), (0, None)):
+        cfg, _ = config_from_dict({"precondition_from": value, "interpenetration": False})
+        opts = make_engine(EngineOptions(cfg, "neutral", None, None, 118, 1)).fit_options
+        assert opts.precondition == expect
+    assert FitConfig().precondition_from == 0
+    with pytest.raises(ConfigError, match=r"x.yaml: precondition_from must be in 0\.\.5"):
+        config_from_dict({"precondition_from": 6}, "x.yaml")
+
+
 def test_config_file_errors(tmp_path: pathlib.Path) -> None:
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "none.yaml")

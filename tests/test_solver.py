@@ -437,3 +437,36 @@ def test_non_finite_start_reports_nan_not_zero() -> None:
     _, st = jax.vmap(solve)(y0)
     assert np.isnan(st.value[0]) and np.isnan(st.initial_value[0])
     assert st.value[1] < 1e-6 and float(st.initial_value[1]) == 8.0
+
+
+def test_unit_scale_is_the_unscaled_solve() -> None:
+    """``scale`` of ones is a change of variables by 1: the same solve, up to the round-off of
+    a differently fused program (float64)."""
+    y0 = rosen_start(6)
+    y1, s1 = minimize(rosenbrock, y0, max_steps=40)
+    y2, s2 = minimize(rosenbrock, y0, max_steps=40, scale=jnp.ones(6))
+    np.testing.assert_allclose(y2, y1, rtol=1e-9)
+    assert int(s1.num_steps) == int(s2.num_steps)
+
+
+def test_diagonal_scaling_of_a_badly_scaled_bowl() -> None:
+    """f = Σ a_i (y_i − c_i)² with a_i from 1 to 1e8 (the spread of the fit's Hessian
+    diagonal). Unscaled, L-BFGS is still far from c after 20 iterations; with the Jacobi
+    scales ``1/√a`` the problem is the unit bowl in z and the solve ends at c within a few
+    iterations, returned in the original variables (a dict with a float32 leaf)."""
+    a = {"t": jnp.array([1e8, 1e7]), "e": jnp.logspace(0, 4, 6).astype(jnp.float32)}
+    c = {"t": jnp.array([0.3, -2.0]), "e": jnp.linspace(-1.0, 1.0, 6).astype(jnp.float32)}
+
+    def bowl(y: dict, args: None) -> jax.Array:
+        return sum(jnp.sum(a[k] * (y[k] - c[k]) ** 2) for k in y)
+
+    y0 = jax.tree.map(jnp.zeros_like, c)
+    y_raw, st_raw = minimize(bowl, y0, max_steps=20, rtol=1e-15, atol=1e-12)
+    s = jax.tree.map(lambda x: 1.0 / jnp.sqrt(x), a)
+    y, st = minimize(bowl, y0, max_steps=20, rtol=1e-15, atol=1e-12, scale=s)
+    assert y["e"].dtype == jnp.float32 and y["t"].dtype == jnp.float64
+    for k in c:
+        np.testing.assert_allclose(y[k], c[k], atol=1e-6)
+    assert int(st.num_steps) <= 5
+    raw_gap = max(float(jnp.max(jnp.abs(y_raw[k] - c[k]))) for k in c)
+    assert raw_gap > 1e-2, raw_gap  # the unscaled solve is what the scaling is for
