@@ -420,11 +420,12 @@ _UNSCALED = ("left_hand_pose", "right_hand_pose", "leye_pose", "reye_pose")
 def curvature_scale(fn: Callable[[FitVariables], Array], v: FitVariables) -> FitVariables:
     """Diagonal preconditioner of one stage: ``s_i = sqrt(m / |H_ii|)`` with ``H_ii`` the exact
     diagonal of the Hessian of ``fn`` at ``v`` (one Hessian-vector product per variable,
-    forward over reverse) and ``m`` the median of ``|H_ii|``. In ``z = y / s`` every variable
+    forward over reverse) and ``m`` the median of ``|H_ii|`` over the scaled variables (not
+    :data:`_UNSCALED`). In ``z = y / s`` every scaled variable
     then has about the same curvature ``m`` (Jacobi scaling; the stage objective's diagonal
     spans about seven orders of magnitude, from the camera translation to the expression).
     :data:`_UNSCALED` variables keep ``s = 1``; a curvature below ``1e-6 m`` counts as
-    ``1e-6 m``."""
+    ``1e-6 m``. Pure; ``jit``/``vmap``-safe (per row under ``vmap``)."""
     flat, unravel = _ravel(v)
     grad = jax.grad(lambda x: fn(unravel(x)))
     eye = jnp.eye(flat.shape[0], dtype=flat.dtype)
