@@ -124,6 +124,11 @@ class FitOptions:
     chunk: int = 1
     precondition: int | None = None
 
+    def __post_init__(self) -> None:
+        if self.precondition is not None and self.precondition < 0:
+            raise ValueError(f"FitOptions.precondition must be None or a stage index >= 0, "
+                             f"got {self.precondition}")  # fmt: skip
+
     def for_schedule(self, schedule: StageWeights) -> FitOptions:
         """These options with ``collision_start`` set to the first stage of ``schedule`` whose
         collision weight is non-zero and ``face_free_stages`` to the number of leading stages

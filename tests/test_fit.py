@@ -450,3 +450,5 @@ def test_preconditioned_stages_from_the_pruning_stage(batched_result):
     assert np.all(a <= np.asarray(res.stage_start) * (1 + 1e-6))
     assert np.all(np.isfinite(a))
     assert np.all(a[:, -1] < b[:, -1]), (a[:, -1], b[:, -1])
+    with pytest.raises(ValueError, match="precondition must be None or a stage index"):
+        FitOptions(precondition=-1)
