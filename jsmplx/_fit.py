@@ -84,8 +84,10 @@ class FitOptions:
       the camera stage; the default 3 prunes before the costly collision stages: the loss
       after stage 1 did not predict the final winner, the loss after stage 3 did, see
       ``benchmarks/RESULTS.md``). ``chunk`` persons form one compiled unit of work; the default 1
-      makes a person's result independent of the other persons (a chunk of several persons
-      batches better on a CPU, but a person's place in it changes the round-off).
+      makes a person's result independent of the other persons (a person's place in a larger
+      chunk changes the round-off). On the 2-core CPU larger chunks were not faster per person
+      either (4 or 8 persons per call; RESULTS.md, "Where a fit's time goes"): the rows of a
+      chunk run in lockstep until the slowest has stopped.
     - ``method``: one of :data:`jsmplx._solver.METHODS`; ``history``: the L-BFGS memory.
     - ``flip_threshold``: used by the row-level sweep (:mod:`jsmplx._sweep`) only: 2D
       shoulder distance (px) under which its flipped row is added.
