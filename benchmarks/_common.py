@@ -24,6 +24,7 @@ def environment() -> dict[str, str]:
         "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{jax.device_count()}",
         "cpu_cores": str(os.cpu_count()),
         "machine": platform.machine(),
+        "cpu": cpu_model(),
         "python": platform.python_version(),
         "jax": jax.__version__,
         "numpy": np.__version__,
@@ -34,6 +35,25 @@ def environment() -> dict[str, str]:
         except Exception:  # noqa: BLE001
             pass
     return info
+
+
+def cpu_model() -> str:
+    """The CPU's model name and its widest x86 vector extension (``avx512f``, ``avx2``…) from
+    ``/proc/cpuinfo``: XLA:CPU, numpy and OpenBLAS pick their kernels by it, so round-off, and
+    with it a fit's basin, can differ between CPUs. ``platform.processor()`` elsewhere."""
+    try:
+        text = pathlib.Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or "unknown"
+    name, flags = "unknown", set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and name == "unknown":
+            name = " ".join(value.split())
+        elif key.strip() == "flags" and not flags:
+            flags = set(value.split())
+    simd = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "")
+    return f"{name} ({simd})" if simd else name
 
 
 def env_line() -> str:

@@ -8,7 +8,9 @@ same frames with other ``(collision_iters, collision_every)`` pairs, for example
 (a cap that is never the usual stop, and one detection per 100 iterations), and optionally
 another number of hypotheses kept after the pruning stage (``60:30:4``; default 2 of 8),
 and optionally the stages from the 0-based stage N on solved in Jacobi-scaled variables
-(``60:30:2:p3``: :attr:`jsmplx.FitOptions.precondition` = 3, stages 4 and 5), through the public
+(``60:30:2:p3``: :attr:`jsmplx.FitOptions.precondition` = 3, stages 4 and 5), and optionally
+another cap on the stages without collision (``60:30:2:m100``: :attr:`jsmplx.FitOptions.max_iters`
+= 100 for stages 1–3, default 200), through the public
 :func:`jsmplx.fit` with the library's other defaults (8 hypotheses, pruned after stage 3):
 
 - issue 12's eight everyday poses (:data:`benchmarks.hypotheses.EVERYDAY_POSES`, 1000 px,
@@ -22,8 +24,8 @@ stage (any stage: the collision stages or the 200-iteration cap of the others), 
 L-BFGS iterations of the two collision stages, and seconds per person. Run it with the command
 line's two host devices (``JAX_NUM_CPU_DEVICES=2``) to measure what ``jsmplx fit`` does.
 
-    JAX_NUM_CPU_DEVICES=2 python -m benchmarks.convergence [--configs 60:30,1000:100,60:30:2:p3]
-        [--frames N] [--no-write]
+    JAX_NUM_CPU_DEVICES=2 python -m benchmarks.convergence
+        [--configs 60:30,1000:100,60:30:2:p3,60:30:2:m100] [--frames N] [--no-write]
 """
 
 from __future__ import annotations
@@ -45,21 +47,36 @@ def _stats(err: np.ndarray) -> str:
     return f"{err.mean():.1f} / {np.median(err):.1f} / {err.max():.1f}"
 
 
+def _parse_config(text: str) -> tuple[int, int, int, int | None, int]:
+    """``collision_iters:collision_every[:keep][:pN][:mN]`` as ``(cap, every, keep, pre,
+    max_iters)``; keep defaults to 2, pN (precondition) to none, mN (max_iters) to the
+    library's default."""
+    nums, tags = [], {}
+    for f in text.split(":"):
+        if f[:1] in ("p", "m"):
+            if f[0] in tags or not f[1:].isdigit():
+                raise ValueError(f"bad config field {f!r} in {text!r}")
+            tags[f[0]] = int(f[1:])
+        elif tags:
+            raise ValueError(f"numbers come before pN/mN in {text!r}")
+        else:
+            nums.append(int(f))
+    if not 2 <= len(nums) <= 3:
+        raise ValueError(f"expected collision_iters:collision_every[:keep] in {text!r}")
+    return (*(nums + [2])[:3], tags.get("p"), tags.get("m", jsmplx.FitOptions().max_iters))
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", default="60:30,1000:100",
-                    help="comma-separated collision_iters:collision_every[:keep][:pN] "
+                    help="comma-separated collision_iters:collision_every[:keep][:pN][:mN] "
                     "(keep: hypotheses kept after the pruning stage, default 2; pN: diagonal "
-                    "scaling from the 0-based stage N, FitOptions.precondition)")  # fmt: skip
+                    "scaling from the 0-based stage N, FitOptions.precondition; mN: cap of the "
+                    "stages without collision, FitOptions.max_iters)")  # fmt: skip
     ap.add_argument("--frames", type=int, default=24, help="frames of the evaluation set")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
-    configs = []
-    for c in args.configs.split(","):
-        fields = c.split(":")
-        pre = int(fields[-1][1:] or 0) if fields[-1].startswith("p") else None
-        nums = [int(x) for x in fields[: len(fields) - (pre is not None)]]
-        configs.append((*(nums + [2])[:3], pre))
+    configs = [_parse_config(c) for c in args.configs.split(",")]
     t_start = time.perf_counter()
 
     model, prior = procedural_model(), demo_prior()
@@ -82,12 +99,14 @@ def main(argv: list[str] | None = None) -> dict:
 
     rows, out = [], {}
     default = jsmplx.FitOptions()
-    for cap, every, keep, pre in configs:
+    for cap, every, keep, pre, iters in configs:
         opts = jsmplx.FitOptions(collision_iters=cap, collision_every=every, keep=keep,
-                                 precondition=pre)  # fmt: skip
+                                 precondition=pre, max_iters=iters)  # fmt: skip
         label = f"cap {cap}, detection every {every}, keep {keep}"
         if pre is not None:
             label += f", preconditioned from stage {pre + 1}"
+        if iters != default.max_iters:
+            label += f", stages 1–3 capped at {iters}"
         if opts == default:
             label += " (default)"
         times = []
@@ -114,7 +133,7 @@ def main(argv: list[str] | None = None) -> dict:
             lo += n
         rows.append(f"| {label} | " + " | ".join(cells) + " |")
         print(rows[-1], flush=True)
-        out[(cap, every, keep, pre)] = {
+        out[(cap, every, keep, pre, iters)] = {
             "everyday_exact": float(e[:n_ev].mean()),
             "everyday_noisy": float(e[n_ev:].mean()),
             "s_per_person": per,
@@ -128,7 +147,8 @@ def main(argv: list[str] | None = None) -> dict:
         "VPoser, float32, `jsmplx.fit` with the default options except the collision "
         "stages' cap (`collision_iters`), their detection cadence (`collision_every`) and the "
         "hypotheses kept after pruning (`keep`) and, where the row says so, the stages "
-        "solved in Jacobi-scaled variables (`precondition`). Everyday: "
+        "solved in Jacobi-scaled variables (`precondition`) or another cap on the stages "
+        "without collision (`max_iters`, default 200). Everyday: "
         "issue 12's eight poses (1000 px, f = 5000 px), exact, and 3 px noise with 10 % of "
         "the points dropped, one batch of 16, fitted twice (the time is the second, compiled "
         f"call). Evaluation set: {args.frames} frames (seed 0), exact and noisy; hard poses: "
