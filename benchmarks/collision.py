@@ -77,10 +77,15 @@ def main(argv=None) -> int:
     tri = jnp.asarray(v[f], jnp.float32)
     faces, fparts = jnp.asarray(f), jnp.asarray(parts)
     parents = jnp.asarray(C.SMPLX_PARENTS, jnp.int32)
-    kw = dict(faces=faces, face_parts=fparts, part_parents=parents)
+    # the part masks packed on the host, as jsmplx.self_collision does for the fit
+    kw_base = dict(faces=faces, face_parts=fparts, part_parents=parents)
+    kw = dict(kw_base, part_bits=jnp.asarray(C.part_pair_bits(np.asarray(parents))))
 
     def detect(t):
         return C.find_collisions(t, MAX_COLLISIONS, **kw, **TUNED)
+
+    def detect_in_program(t):  # baseline: the masks built from part_parents in the program
+        return C.find_collisions(t, MAX_COLLISIONS, **kw_base, **TUNED)
 
     def penalty(t, pairs):
         return jax.value_and_grad(C.penetration_penalty)(t, pairs)
@@ -105,6 +110,10 @@ def main(argv=None) -> int:
     t_both = _times(lambda: both_j(tri), args.reps)
     mem_both = _temp_mib(both_j, tri)
     rows.append(("1", "detection", *t_det, 1))
+    det_p = jax.jit(detect_in_program)
+    assert np.array_equal(np.asarray(det_p(tri)[0]), np.asarray(pairs))
+    rows.append(("1", "detection, part masks built in the program (baseline)",
+                 *_times(lambda: det_p(tri), args.reps), 1))  # fmt: skip
     rows.append(("1", "penalty + gradient (pairs given)", *t_pen, 1))
     rows.append(("1", "detection + penalty + gradient", *t_both, 1))
 
@@ -135,7 +144,7 @@ def main(argv=None) -> int:
         rows.append(("1", "detection, no part filter", *t_unf, 1))
 
     # Baseline: all pairs, same exact test, in the same run.
-    brute = jax.jit(lambda t: C.find_collisions_brute_force(t, MAX_COLLISIONS, **kw))
+    brute = jax.jit(lambda t: C.find_collisions_brute_force(t, MAX_COLLISIONS, **kw_base))
     bpairs, bcount1, bover = brute(tri)
     same = {tuple(p) for p in np.asarray(pairs)[: int(count)]} == {
         tuple(p) for p in np.asarray(bpairs)[: int(bcount1)]

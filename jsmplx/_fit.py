@@ -150,12 +150,15 @@ class SelfCollision(eqx.Module):
     ``max_pairs`` and ``max_candidates`` size the traversal buffers of
     :func:`jsmplx.collision.find_collisions` (tuned on the official face count, see
     ``benchmarks/RESULTS.md``); ``margin`` also reports pairs closer than it. Overflow of any
-    buffer is reported by :meth:`detect`.
+    buffer is reported by :meth:`detect`. ``part_bits``: the part masks of ``part_parents``
+    packed on the host (:func:`jsmplx.collision.part_pair_bits`; :func:`self_collision` sets
+    it), so that a detection does not rebuild them; ``None`` builds them in the program.
     """
 
     faces: Array
     face_parts: Array
     part_parents: Array
+    part_bits: Array | None = None
     max_collisions: int = eqx.field(static=True, default=256)
     sigma: float = eqx.field(static=True, default=1e-4)
     penalize_outside: bool = eqx.field(static=True, default=True)
@@ -166,7 +169,7 @@ class SelfCollision(eqx.Module):
     max_candidates: int | None = eqx.field(static=True, default=4096)
 
     def _find(
-        self, tris: Array, faces: Array, parts: Array, parents: Array
+        self, tris: Array, faces: Array, parts: Array, parents: Array, *bits: Array
     ) -> tuple[Array, Array, Array]:
         return _collision.find_collisions(
             tris,
@@ -178,6 +181,7 @@ class SelfCollision(eqx.Module):
             node_capacity=self.node_capacity,
             max_pairs=self.max_pairs,
             max_candidates=self.max_candidates,
+            part_bits=bits[0] if bits else None,
         )
 
     def detect(self, vertices: Float[Array, "V 3"]) -> tuple[Array, Array, Array]:
@@ -190,22 +194,23 @@ class SelfCollision(eqx.Module):
         tris = jax.lax.stop_gradient(vertices[self.faces])
 
         @jax.custom_batching.custom_vmap
-        def run(t, faces, parts, parents):
-            return self._find(t, faces, parts, parents)
+        def run(t, faces, parts, parents, *bits):
+            return self._find(t, faces, parts, parents, *bits)
 
         @run.def_vmap
-        def _rule(axis_size, in_batched, t, faces, parts, parents):
+        def _rule(axis_size, in_batched, t, faces, parts, parents, *bits):
             if not any(in_batched):
-                return self._find(t, faces, parts, parents), (False, False, False)
+                return self._find(t, faces, parts, parents, *bits), (False, False, False)
             args = [
                 a if b else jnp.broadcast_to(a, (axis_size, *a.shape))
-                for a, b in zip((t, faces, parts, parents), in_batched, strict=True)
+                for a, b in zip((t, faces, parts, parents, *bits), in_batched, strict=True)
             ]
             if _backend.collision_batching() == "vmap":  # chosen per backend (jsmplx._backend)
                 return jax.vmap(self._find)(*args), (True, True, True)
             return jax.lax.map(lambda a: self._find(*a), tuple(args)), (True, True, True)
 
-        return run(tris, self.faces, self.face_parts, self.part_parents)
+        extra = () if self.part_bits is None else (self.part_bits,)
+        return run(tris, self.faces, self.face_parts, self.part_parents, *extra)
 
     def penalty(
         self, vertices: Float[Array, "V 3"], pairs: Array | None = None
@@ -213,7 +218,8 @@ class SelfCollision(eqx.Module):
         """``E_C`` (eq. (1)–(4)) of the posed mesh on ``pairs`` (detected now when None)."""
         if pairs is None:
             tris = jax.lax.stop_gradient(vertices[self.faces])
-            pairs, _, _ = self._find(tris, self.faces, self.face_parts, self.part_parents)
+            extra = () if self.part_bits is None else (self.part_bits,)
+            pairs, _, _ = self._find(tris, self.faces, self.face_parts, self.part_parents, *extra)
         tris = vertices[self.faces]
         return _collision.penetration_penalty(tris, pairs, self.sigma, self.penalize_outside)
 
@@ -242,6 +248,7 @@ def self_collision(
         faces=model.faces,
         face_parts=jax.device_put(np.asarray(parts, np.int32)),
         part_parents=jax.device_put(np.asarray(parents, np.int32)),
+        part_bits=jax.device_put(_collision.part_pair_bits(np.asarray(parents))),
         max_collisions=max_collisions,
         max_vertices=max_vertices,
         sigma=sigma,

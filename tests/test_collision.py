@@ -189,6 +189,26 @@ def test_body_with_arm_in_torso_matches_oracle_and_filter():
     assert _pairs_set(kept, ckept) == got and int(craw) > len(got)
 
 
+def test_host_part_bits_equal_the_masks_and_give_the_same_pairs():
+    # the host-packed masks decode to part_pair_mask (own bit on the diagonal, partner bits
+    # where allowed), and passing them finds the same pairs as building them in the program
+    allowed = np.asarray(C.part_pair_mask(jnp.asarray(PARENTS)))
+    bits = C.part_pair_bits(np.asarray(PARENTS))
+    n = len(PARENTS)
+    w = -(-n // 32)
+    assert bits.dtype == np.uint32 and bits.shape == (n, 2 * w)
+    unpack = lambda words: ((words[:, np.arange(n) // 32] >> (np.arange(n) % 32)) & 1) > 0  # noqa: E731
+    np.testing.assert_array_equal(unpack(bits[:, :w]), np.eye(n, dtype=bool))
+    np.testing.assert_array_equal(unpack(bits[:, w:]), allowed)
+    v, f, parts = _body(90)
+    kw = dict(faces=f, face_parts=parts, part_parents=PARENTS)
+    got = _check_against_oracle(v[f], **kw)
+    p, c, o = _detect(jnp.asarray(v[f]), **kw, part_bits=bits)
+    assert not bool(o) and _pairs_set(p, c) == got
+    with pytest.raises(ValueError, match="part_bits needs face_parts"):
+        _detect(jnp.asarray(v[f]), faces=f, part_bits=bits)
+
+
 def test_rest_pose_body_has_no_pairs_after_filtering():
     v, f, parts = _body(0)
     tri = jnp.asarray(v[f])

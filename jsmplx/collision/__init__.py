@@ -17,6 +17,7 @@ from ._parts import SMPLX_PARENTS as SMPLX_PARENTS
 from ._parts import face_parts_from_weights as face_parts_from_weights
 from ._parts import filter_pairs as filter_pairs
 from ._parts import load_part_segmentation as load_part_segmentation
+from ._parts import part_pair_bits as part_pair_bits
 from ._parts import part_pair_mask as part_pair_mask
 from ._penalty import cone_field as cone_field
 from ._penalty import penetration_penalty as penetration_penalty
@@ -44,6 +45,7 @@ __all__ = [
     "level_capacities",
     "filter_pairs",
     "part_pair_mask",
+    "part_pair_bits",
     "face_parts_from_weights",
     "load_part_segmentation",
     "SMPLX_PARENTS",

@@ -146,6 +146,7 @@ def _detect(
     node_capacity: int,
     max_pairs: int | None,
     max_candidates: int | None,
+    part_bits: Int[Array, "P W2"] | None = None,
 ):
     """Body of :func:`find_collisions`; also returns the per-level pair counts (for benchmarks)."""
     n_faces = triangles.shape[0]
@@ -179,12 +180,20 @@ def _detect(
     # Part masks [own | partner]: bits of the parts under a node, and of the parts that any of
     # them may collide with; a node pair can hold an allowed face pair iff partner_a & own_b.
     use_parts = face_parts is not None
+    if part_bits is not None and not use_parts:
+        raise ValueError("part_bits needs face_parts")
     if use_parts:
-        if part_parents is None:
+        if part_bits is not None:  # built on the host (part_pair_bits)
+            bits = jnp.asarray(part_bits, jnp.uint32)
+            if bits.ndim != 2 or bits.shape[1] % 2:
+                raise ValueError(f"part_bits must have shape (P, 2W), got {bits.shape}")
+        elif part_parents is None:
             raise ValueError("face_parts needs part_parents")
-        allowed = part_pair_mask(part_parents, ignored_part_pairs)
-        n_parts = allowed.shape[0]
-        bits = jnp.concatenate([_pack_bits(jnp.eye(n_parts, dtype=bool)), _pack_bits(allowed)], -1)
+        else:
+            allowed = part_pair_mask(part_parents, ignored_part_pairs)
+            n_parts = allowed.shape[0]
+            eye = _pack_bits(jnp.eye(n_parts, dtype=bool))
+            bits = jnp.concatenate([eye, _pack_bits(allowed)], -1)
         n_words = bits.shape[1] // 2
         fp = jnp.asarray(face_parts, jnp.int32)[order]
         masks = [jnp.concatenate([bits[fp], jnp.zeros((pad, 2 * n_words), jnp.uint32)])]
@@ -304,6 +313,7 @@ def find_collisions(
     node_capacity: int = 8,
     max_pairs: int | None = None,
     max_candidates: int | None = None,
+    part_bits: Int[Array, "P W2"] | None = None,
 ) -> tuple[Int[Array, "max_collisions 2"], Int[Array, ""], Bool[Array, ""]]:
     """Intersecting triangle pairs of one mesh (no gradient): ``pairs, count, overflow``.
 
@@ -328,6 +338,9 @@ def find_collisions(
             ``min(node_capacity·2^l, max_pairs)`` node pairs (:func:`level_capacities`;
             no ceiling by default).
         max_candidates: static; leaf pairs passed to the exact test (default ``2^(D+1)``).
+        part_bits: the packed part masks of ``part_parents`` and ``ignored_part_pairs``
+            (:func:`jsmplx.collision.part_pair_bits`, built once on the host); when given,
+            ``part_parents`` is not read. The same pairs; the detection does not rebuild them.
 
     Returns:
         ``pairs`` (max_collisions, 2) int32 with ``pairs[k, 0] < pairs[k, 1]``, each pair once,
@@ -346,5 +359,6 @@ def find_collisions(
         node_capacity,
         max_pairs,
         max_candidates,
+        part_bits,
     )
     return pairs, count, overflow

@@ -8,6 +8,7 @@ the skinning weights of the model or from the reference's ``{segm, parents}`` pi
 from __future__ import annotations
 
 import pathlib
+from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
@@ -19,6 +20,7 @@ __all__ = [
     "SMPLX_PARENTS",
     "SMPLX_IGNORED_PART_PAIRS",
     "part_pair_mask",
+    "part_pair_bits",
     "filter_pairs",
     "face_parts_from_weights",
     "load_part_segmentation",
@@ -47,16 +49,47 @@ def part_pair_mask(
     ``parents[q] == p``) and for the ``ignored_part_pairs`` (static; either order), as in the
     face filter of the reference (REFERENCE §7). ``part_parents`` may be traced.
     """
-    parents = jnp.asarray(part_parents)
+    return _allowed(jnp.asarray(part_parents), ignored_part_pairs, jnp)
+
+
+def _allowed(parents: Any, ignored_part_pairs: tuple[tuple[int, int], ...], xp: Any) -> Any:
+    """:func:`part_pair_mask` with the array module ``xp`` (jax.numpy traced, numpy on the
+    host)."""
     n = parents.shape[0]
-    ids = jnp.arange(n)
+    ids = xp.arange(n)
     same = ids[:, None] == ids[None, :]
     kin = (parents[:, None] == ids[None, :]) | (parents[None, :] == ids[:, None])
     ign = np.zeros((n, n), bool)
     for a, b in ignored_part_pairs:
         if 0 <= a < n and 0 <= b < n:
             ign[a, b] = ign[b, a] = True
-    return ~(same | kin | jnp.asarray(ign))
+    return ~(same | kin | xp.asarray(ign))
+
+
+def part_pair_bits(
+    part_parents: np.ndarray,
+    ignored_part_pairs: tuple[tuple[int, int], ...] = SMPLX_IGNORED_PART_PAIRS,
+) -> np.ndarray:
+    """The part masks that :func:`jsmplx.collision.find_collisions` prunes its tree with, built
+    on the host (numpy): row p is ``[own | partner]``, ``W = ⌈P / 32⌉`` ``uint32`` words each,
+    bit q of word ``q // 32`` set in ``own`` for q = p and in ``partner`` where
+    ``part_pair_mask(part_parents, ignored_part_pairs)[p, q]``. Shape ``(P, 2W)``.
+
+    Passed as ``part_bits``, it spares the compiled detection from rebuilding these masks
+    from a traced ``part_parents``, which XLA:CPU fused into the per-face gather and so
+    recomputed for every face."""
+    parents = np.asarray(part_parents, np.int64).reshape(-1)
+    n = parents.shape[0]
+    allowed = _allowed(parents, ignored_part_pairs, np)
+    w = max(1, -(-n // 32))
+
+    def pack(rows: np.ndarray) -> np.ndarray:
+        padded = np.zeros((n, w * 32), np.uint64)
+        padded[:, :n] = rows
+        weights = np.left_shift(np.uint64(1), np.arange(32, dtype=np.uint64))
+        return (padded.reshape(n, w, 32) * weights).sum(-1).astype(np.uint32)
+
+    return np.concatenate([pack(np.eye(n, dtype=bool)), pack(allowed)], axis=1)
 
 
 def filter_pairs(
