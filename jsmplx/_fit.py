@@ -168,6 +168,11 @@ class SelfCollision(eqx.Module):
     max_pairs: int | None = eqx.field(static=True, default=16384)
     max_candidates: int | None = eqx.field(static=True, default=4096)
 
+    def _operands(self) -> tuple[Array, ...]:
+        """The arrays :meth:`_find` reads after the triangles (``part_bits`` when set)."""
+        bits = () if self.part_bits is None else (self.part_bits,)
+        return (self.faces, self.face_parts, self.part_parents, *bits)
+
     def _find(
         self, tris: Array, faces: Array, parts: Array, parents: Array, *bits: Array
     ) -> tuple[Array, Array, Array]:
@@ -209,8 +214,7 @@ class SelfCollision(eqx.Module):
                 return jax.vmap(self._find)(*args), (True, True, True)
             return jax.lax.map(lambda a: self._find(*a), tuple(args)), (True, True, True)
 
-        extra = () if self.part_bits is None else (self.part_bits,)
-        return run(tris, self.faces, self.face_parts, self.part_parents, *extra)
+        return run(tris, *self._operands())
 
     def penalty(
         self, vertices: Float[Array, "V 3"], pairs: Array | None = None
@@ -218,8 +222,7 @@ class SelfCollision(eqx.Module):
         """``E_C`` (eq. (1)–(4)) of the posed mesh on ``pairs`` (detected now when None)."""
         if pairs is None:
             tris = jax.lax.stop_gradient(vertices[self.faces])
-            extra = () if self.part_bits is None else (self.part_bits,)
-            pairs, _, _ = self._find(tris, self.faces, self.face_parts, self.part_parents, *extra)
+            pairs, _, _ = self._find(tris, *self._operands())
         tris = vertices[self.faces]
         return _collision.penetration_penalty(tris, pairs, self.sigma, self.penalize_outside)
 

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._parts import SMPLX_IGNORED_PART_PAIRS, part_pair_mask
+from ._parts import SMPLX_IGNORED_PART_PAIRS, _mask_bits, part_pair_mask
 from ._tritri import triangles_intersect
 
 __all__ = ["morton_codes", "morton_order", "find_collisions", "level_capacities"]
@@ -92,15 +92,6 @@ def level_capacities(
         for lvl in range(depth)
     ]
     return (*caps, max_candidates)
-
-
-def _pack_bits(rows: Bool[Array, "P Q"]) -> Int[Array, "P W"]:
-    """Pack boolean rows into ``uint32`` words, bit q of word ``q // 32`` for column q."""
-    p, q = rows.shape
-    w = max(1, -(-q // 32))
-    padded = jnp.zeros((p, w * 32), bool).at[:, :q].set(rows).reshape(p, w, 32)
-    shifts = jnp.arange(32, dtype=jnp.uint32)
-    return jnp.sum(padded.astype(jnp.uint32) << shifts, axis=-1, dtype=jnp.uint32)
 
 
 def _prefix_sum(x: Int[Array, " N"], block: int = 64) -> Int[Array, " N"]:
@@ -190,10 +181,7 @@ def _detect(
         elif part_parents is None:
             raise ValueError("face_parts needs part_parents")
         else:
-            allowed = part_pair_mask(part_parents, ignored_part_pairs)
-            n_parts = allowed.shape[0]
-            eye = _pack_bits(jnp.eye(n_parts, dtype=bool))
-            bits = jnp.concatenate([eye, _pack_bits(allowed)], -1)
+            bits = _mask_bits(part_pair_mask(part_parents, ignored_part_pairs), jnp)
         n_words = bits.shape[1] // 2
         fp = jnp.asarray(face_parts, jnp.int32)[order]
         masks = [jnp.concatenate([bits[fp], jnp.zeros((pad, 2 * n_words), jnp.uint32)])]

@@ -79,17 +79,23 @@ def part_pair_bits(
     from a traced ``part_parents``, which XLA:CPU fused into the per-face gather and so
     recomputed for every face."""
     parents = np.asarray(part_parents, np.int64).reshape(-1)
-    n = parents.shape[0]
-    allowed = _allowed(parents, ignored_part_pairs, np)
-    w = max(1, -(-n // 32))
+    return _mask_bits(_allowed(parents, ignored_part_pairs, np), np)
 
-    def pack(rows: np.ndarray) -> np.ndarray:
-        padded = np.zeros((n, w * 32), np.uint64)
-        padded[:, :n] = rows
-        weights = np.left_shift(np.uint64(1), np.arange(32, dtype=np.uint64))
-        return (padded.reshape(n, w, 32) * weights).sum(-1).astype(np.uint32)
 
-    return np.concatenate([pack(np.eye(n, dtype=bool)), pack(allowed)], axis=1)
+def _mask_bits(allowed: Any, xp: Any) -> Any:
+    """``[own | partner]`` words per part from the ``(P, P)`` boolean ``allowed`` matrix, with
+    the array module ``xp`` (numpy on the host, jax.numpy in a traced program)."""
+    n = allowed.shape[0]
+    return xp.concatenate([_pack_rows(xp.eye(n, dtype=bool), xp), _pack_rows(allowed, xp)], -1)
+
+
+def _pack_rows(rows: Any, xp: Any) -> Any:
+    """Boolean rows packed into ``uint32`` words: bit q of word ``q // 32`` for column q."""
+    p, q = rows.shape
+    w = max(1, -(-q // 32))
+    padded = xp.concatenate([rows, xp.zeros((p, w * 32 - q), bool)], -1).reshape(p, w, 32)
+    shifts = xp.arange(32, dtype=xp.uint32)
+    return xp.sum(padded.astype(xp.uint32) << shifts, axis=-1, dtype=xp.uint32)
 
 
 def filter_pairs(
