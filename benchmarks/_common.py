@@ -25,6 +25,7 @@ def environment() -> dict[str, str]:
         "cpu_cores": str(os.cpu_count()),
         "machine": platform.machine(),
         "cpu": cpu_model(),
+        "malloc": malloc_setting(),
         "python": platform.python_version(),
         "jax": jax.__version__,
         "numpy": np.__version__,
@@ -54,6 +55,20 @@ def cpu_model() -> str:
             flags = set(value.split())
     simd = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "")
     return f"{name} ({simd})" if simd else name
+
+
+def malloc_setting() -> str:
+    """How the C allocator hands out the large buffers of an XLA:CPU call: ``GLIBC_TUNABLES``
+    when set (``glibc.malloc.hugetlb=1`` backs large blocks with transparent huge pages) and
+    the kernel's transparent-huge-page mode. Each large temporary of a call is fresh memory
+    whose pages the kernel zeroes on first touch, so this setting changes the speed of
+    single compiled calls (``benchmarks.forward``); see RESULTS.md, "Page faults"."""
+    try:
+        text = pathlib.Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text()
+        mode = text.split("[", 1)[1].split("]", 1)[0] if "[" in text else text.strip()
+    except OSError:
+        mode = "n/a"
+    return f"GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}, THP {mode}"
 
 
 def env_line() -> str:

@@ -14,9 +14,12 @@ import argparse
 import json
 import os
 import pathlib
+import resource
 import subprocess
 import tempfile
 import textwrap
+import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -204,6 +207,19 @@ _TORCH_SCRIPT = textwrap.dedent(
 )
 
 
+def page_faults(fn: Any, calls: int = 5) -> tuple[float, float, float]:
+    """Minor page faults, system (kernel) CPU seconds and wall seconds per call of ``fn``,
+    over ``calls`` calls after a warm one (``getrusage`` of this process): the kernel's work
+    of handing fresh, zeroed pages to each call's large buffers."""
+    jax.block_until_ready(fn())
+    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    for _ in range(calls):
+        jax.block_until_ready(fn())
+    wall = (time.perf_counter() - t0) / calls
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    return (r1.ru_minflt - r0.ru_minflt) / calls, (r1.ru_stime - r0.ru_stime) / calls, wall
+
+
 def bench_torch(python: str, folder: pathlib.Path, batches: list[int]) -> dict | None:
     try:
         proc = subprocess.run(
@@ -241,6 +257,8 @@ def main(argv: list[str] | None = None) -> None:
         folder = pathlib.Path(tmp)
         path = write_official_size_model(folder)
         progs = _jax_programs(jsmplx.load_model(path))
+        pbig = _params(batches[-1])
+        faults = {name: page_faults(lambda g=progs[name][1]: g(pbig)) for name in progs}
         p2 = _params(2)
         for a, b in zip(progs["jsmplx"][0](p2), progs["plain"][0](p2), strict=True):
             np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-4)
@@ -292,6 +310,11 @@ def main(argv: list[str] | None = None) -> None:
         f"calls). Load average (1 min) {load0[0]:.1f} at the start, {load1[0]:.1f} at the end "
         f"on {os.cpu_count()} cores: the machine was shared, the numbers are upper bounds on "
         "the time (lower bounds on the speed).\n\n" + "\n".join(rows)
+        + f"\n\nPage faults per forward+grad call at B = {batches[-1]} (5 calls, `getrusage`; "
+        "each call's large buffers are fresh pages the kernel zeroes on first touch): "
+        + "; ".join(f"{name} {n:.0f} minor faults, {1e3 * sys_s:.1f} ms system CPU in "
+                    f"{1e3 * wall:.1f} ms wall" for name, (n, sys_s, wall) in faults.items())
+        + "."
     )  # fmt: skip
     if not args.no_record:
         cmd = command_line("forward", argv)

@@ -18,3 +18,34 @@ def test_convergence_config_fields():
     for bad in ("60", "60:30:2:1", "60:p3:30", "60:30:p3:p4", "60:30:mx"):
         with pytest.raises(ValueError):
             _parse_config(bad)
+
+
+def test_page_faults_counts_fresh_pages():
+    """A call that touches a fresh 64 MB block each time (above glibc's mmap threshold, so the
+    kernel hands out zeroed pages again at every call) shows one fault per 4 KB page, unless
+    huge pages back the block (glibc's hugetlb tunable, or the kernel's THP mode
+    "always": fewer). numpy's own huge-page
+    advice is switched off for the check."""
+    import os
+
+    import numpy as np
+
+    from benchmarks._common import malloc_setting
+    from benchmarks.forward import page_faults
+
+    n_bytes = 64 * 2**20
+    prev = np._core.multiarray._set_madvise_hugepage(False)
+    try:
+        faults, system_s, wall_s = page_faults(lambda: np.ones(n_bytes // 8).sum(), calls=3)
+    finally:
+        np._core.multiarray._set_madvise_hugepage(prev)
+    pages = n_bytes / 4096
+    thp = malloc_setting().rsplit("THP ", 1)[-1]
+    if thp == "always":  # the kernel may back any large block with huge pages
+        assert 0 < faults <= 1.1 * pages
+    elif "hugetlb" in os.environ.get("GLIBC_TUNABLES", "") and thp == "madvise":
+        assert 0 < faults < 0.1 * pages
+    else:
+        assert 0.95 * pages <= faults <= 1.1 * pages
+    assert system_s >= 0.0 and wall_s > 0.0
+    assert malloc_setting().startswith("GLIBC_TUNABLES=")
