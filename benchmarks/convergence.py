@@ -10,7 +10,9 @@ another number of hypotheses kept after the pruning stage (``60:30:4``; default 
 and optionally the stages from the 0-based stage N on solved in Jacobi-scaled variables
 (``60:30:2:p3``: :attr:`jsmplx.FitOptions.precondition` = 3, stages 4 and 5), and optionally
 another cap on the stages without collision (``60:30:2:m100``: :attr:`jsmplx.FitOptions.max_iters`
-= 100 for stages 1–3, default 200), through the public
+= 100 for stages 1–3, default 200), and optionally the L-BFGS memory carried from each stage
+to the next or not (``60:30:2:c1`` / ``60:30:2:c0``: :attr:`jsmplx.FitOptions.carry_memory`,
+default on), through the public
 :func:`jsmplx.fit` with the library's other defaults (8 hypotheses, pruned after stage 3):
 
 - issue 12's eight everyday poses (:data:`benchmarks.hypotheses.EVERYDAY_POSES`, 1000 px,
@@ -25,7 +27,7 @@ L-BFGS iterations of the two collision stages, and seconds per person. Run it wi
 line's two host devices (``JAX_NUM_CPU_DEVICES=2``) to measure what ``jsmplx fit`` does.
 
     JAX_NUM_CPU_DEVICES=2 python -m benchmarks.convergence
-        [--configs 60:30,1000:100,60:30:2:p3,60:30:2:m100] [--frames N] [--no-write]
+        [--configs 60:30,1000:100,60:30:2:p3,60:30:2:m100,60:30:2:c0] [--frames N] [--no-write]
 """
 
 from __future__ import annotations
@@ -47,32 +49,37 @@ def _stats(err: np.ndarray) -> str:
     return f"{err.mean():.1f} / {np.median(err):.1f} / {err.max():.1f}"
 
 
-def _parse_config(text: str) -> tuple[int, int, int, int | None, int]:
-    """``collision_iters:collision_every[:keep][:pN][:mN]`` as ``(cap, every, keep, pre,
-    max_iters)``; keep defaults to 2, pN (precondition) to none, mN (max_iters) to the
-    library's default."""
+def _parse_config(text: str) -> tuple[int, int, int, int | None, int, bool]:
+    """``collision_iters:collision_every[:keep][:pN][:mN][:c0|c1]`` as ``(cap, every, keep,
+    pre, max_iters, carry)``; keep defaults to 2, pN (precondition) to none, mN (max_iters) and
+    c0/c1 (carry_memory off/on) to the library's defaults."""
     nums, tags = [], {}
     for f in text.split(":"):
-        if f[:1] in ("p", "m"):
+        if f[:1] in ("p", "m", "c"):
             if f[0] in tags or not f[1:].isdigit():
                 raise ValueError(f"bad config field {f!r} in {text!r}")
             tags[f[0]] = int(f[1:])
         elif tags:
-            raise ValueError(f"numbers come before pN/mN in {text!r}")
+            raise ValueError(f"numbers come before pN/mN/cN in {text!r}")
         else:
             nums.append(int(f))
     if not 2 <= len(nums) <= 3:
         raise ValueError(f"expected collision_iters:collision_every[:keep] in {text!r}")
-    return (*(nums + [2])[:3], tags.get("p"), tags.get("m", jsmplx.FitOptions().max_iters))
+    if tags.get("c", 0) not in (0, 1):
+        raise ValueError(f"c0 or c1 expected in {text!r}")
+    default = jsmplx.FitOptions()
+    return (*(nums + [2])[:3], tags.get("p"), tags.get("m", default.max_iters),
+            bool(tags.get("c", default.carry_memory)))
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", default="60:30,1000:100",
-                    help="comma-separated collision_iters:collision_every[:keep][:pN][:mN] "
+                    help="comma-separated collision_iters:collision_every[:keep][:pN][:mN][:cN] "
                     "(keep: hypotheses kept after the pruning stage, default 2; pN: diagonal "
                     "scaling from the 0-based stage N, FitOptions.precondition; mN: cap of the "
-                    "stages without collision, FitOptions.max_iters)")  # fmt: skip
+                    "stages without collision, FitOptions.max_iters; c0/c1: the L-BFGS memory "
+                    "not carried / carried across stages, FitOptions.carry_memory)")  # fmt: skip
     ap.add_argument("--frames", type=int, default=24, help="frames of the evaluation set")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
@@ -99,14 +106,18 @@ def main(argv: list[str] | None = None) -> dict:
 
     rows, out = [], {}
     default = jsmplx.FitOptions()
-    for cap, every, keep, pre, iters in configs:
+    for cap, every, keep, pre, iters, carry in configs:
         opts = jsmplx.FitOptions(collision_iters=cap, collision_every=every, keep=keep,
-                                 precondition=pre, max_iters=iters)  # fmt: skip
+                                 precondition=pre, max_iters=iters,
+                                 carry_memory=carry)  # fmt: skip
         label = f"cap {cap}, detection every {every}, keep {keep}"
         if pre is not None:
             label += f", preconditioned from stage {pre + 1}"
         if iters != default.max_iters:
             label += f", stages 1–3 capped at {iters}"
+        if carry != default.carry_memory:
+            label += (", L-BFGS memory carried across stages" if carry else
+                      ", L-BFGS memory restarted at every stage")  # fmt: skip
         if opts == default:
             label += " (default)"
         times = []
@@ -118,11 +129,12 @@ def main(argv: list[str] | None = None) -> dict:
             times.append(time.perf_counter() - t0)
         e = body_error_mm(res["joints"], day[3])
         coll = np.asarray(res["stage_steps"])[:, -2:].mean(0)
+        its = " / ".join(f"{x:.0f}" for x in np.asarray(res["stage_steps"]).mean(0))
         capped = np.asarray(res["stage_capped"]).any(1)
         per = times[1] / len(day[0])
         cells = [_stats(e[:n_ev]), f"{e[n_ev:].mean():.1f}",
                  f"{int(capped.sum())} of {len(capped)}",
-                 f"{coll[0]:.0f} / {coll[1]:.0f}", f"{per:.3f}"]  # fmt: skip
+                 f"{coll[0]:.0f} / {coll[1]:.0f}", its, f"{per:.3f}"]  # fmt: skip
         res2 = jsmplx.fit(model, rest[0], rest[1], prior=prior, focal_lengths=rest[2],
                           options=opts, batch_size=len(rest[0]))  # fmt: skip
         e2 = body_error_mm(res2["joints"], rest[3])
@@ -133,13 +145,14 @@ def main(argv: list[str] | None = None) -> dict:
             lo += n
         rows.append(f"| {label} | " + " | ".join(cells) + " |")
         print(rows[-1], flush=True)
-        out[(cap, every, keep, pre, iters)] = {
+        out[(cap, every, keep, pre, iters, carry)] = {
             "everyday_exact": float(e[:n_ev].mean()),
             "everyday_noisy": float(e[n_ev:].mean()),
             "s_per_person": per,
         }
     head = ("| collision stages | everyday exact: mean / median / max | everyday noisy: mean "
             "| everyday rows capped | collision-stage iterations (stage 4 / 5) "
+            "| winners' iterations per stage (camera, 1–5; everyday, mean) "
             "| s / person (B = 16, compiled) | " + " | ".join(
                 f"{p[0]}: mean / median / max (rows capped)" for p in parts) + " |")  # fmt: skip
     body = (
@@ -148,12 +161,13 @@ def main(argv: list[str] | None = None) -> dict:
         "stages' cap (`collision_iters`), their detection cadence (`collision_every`) and the "
         "hypotheses kept after pruning (`keep`) and, where the row says so, the stages "
         "solved in Jacobi-scaled variables (`precondition`) or another cap on the stages "
-        "without collision (`max_iters`, default 200). Everyday: "
+        "without collision (`max_iters`, default 200) or the L-BFGS memory carried from "
+        "each stage to the next (`carry_memory`). Everyday: "
         "issue 12's eight poses (1000 px, f = 5000 px), exact, and 3 px noise with 10 % of "
         "the points dropped, one batch of 16, fitted twice (the time is the second, compiled "
         f"call). Evaluation set: {args.frames} frames (seed 0), exact and noisy; hard poses: "
         f"{sizes[2]} frames. Body PA-MPJPE (22 joints) in mm; a row is capped where any of "
-        "its stages stopped on its cap.\n\n" + head + "\n|---|" + "---|" * (5 + len(parts))
+        "its stages stopped on its cap.\n\n" + head + "\n|---|" + "---|" * (6 + len(parts))
         + "\n" + "\n".join(rows) + "\n"
     )  # fmt: skip
     report("Collision stages run to convergence", body, "convergence", argv,

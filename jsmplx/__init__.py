@@ -89,6 +89,8 @@ from ._render import render_scene as render_scene
 from ._render import render_side_view as render_side_view
 from ._safe_pickle import UnsafePickleError as UnsafePickleError
 from ._solver import METHODS as METHODS
+from ._solver import LBFGSMemory as LBFGSMemory
+from ._solver import SolveStats as SolveStats
 from ._solver import StrongWolfe as StrongWolfe
 from ._solver import StrongWolfeLBFGS as StrongWolfeLBFGS
 from ._solver import minimize as minimize
@@ -199,6 +201,8 @@ __all__ = [
     "METHODS",
     "StrongWolfe",
     "StrongWolfeLBFGS",
+    "LBFGSMemory",
+    "SolveStats",
     "minimize",
     "forward_joints",
     "joints_model",

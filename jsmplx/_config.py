@@ -111,6 +111,8 @@ class FitConfig:
     gtol: float = 1e-9
     # first stage (1-based) solved in Jacobi-scaled variables (FitOptions.precondition); 0: none
     precondition_from: int = 0
+    # each stage starts L-BFGS from the curvature pairs of the one before (FitOptions.carry_memory)
+    carry_memory: bool = True
     # Multi-hypothesis search (starting points per person, kept after the first stage).
     hypotheses: int = 8
     hypotheses_keep: int = 2

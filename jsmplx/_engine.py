@@ -90,6 +90,7 @@ class SMPLifyXEngine:
             hypotheses=cfg.hypotheses,
             keep=min(cfg.hypotheses_keep, cfg.hypotheses),
             precondition=cfg.precondition_from - 1 if cfg.precondition_from > 0 else None,
+            carry_memory=bool(cfg.carry_memory),
         )
         collision = None
         if cfg.interpenetration:

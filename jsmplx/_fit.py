@@ -50,7 +50,7 @@ from ._objective import (
     without_face,
 )
 from ._rotations import matrix_to_axis_angle, rodrigues
-from ._solver import DEFAULT_METHOD, SolveStats, _ravel, minimize
+from ._solver import DEFAULT_METHOD, LBFGSMemory, SolveStats, _ravel, minimize
 
 __all__ = [
     "FitOptions",
@@ -105,7 +105,14 @@ class FitOptions:
       stage is scaled. The camera stage is never scaled.
     - ``collision_every``: detection cadence. Colliding pairs are detected every
       ``collision_every`` iterations and reused in between (the L-BFGS memory restarts at
-      each detection); a collision stage ends after a block whose solve met the tolerance.
+      each detection unless ``carry_memory``); a collision stage ends after a block whose
+      solve met the tolerance.
+    - ``carry_memory``: each annealing stage, and each detection block of a collision stage,
+      starts L-BFGS from the curvature pairs of the solve before it
+      (:class:`jsmplx.LBFGSMemory`, N&W §7.2) instead of the identity; the first
+      annealing stage starts from the identity (the camera stage has other variables).
+      With ``method="strong_wolfe_lbfgs"`` (the default) only; other methods ignore it.
+      Measured in ``benchmarks/RESULTS.md`` ("L-BFGS memory across stages").
     """
 
     max_iters: int = 200
@@ -125,6 +132,7 @@ class FitOptions:
     prune_after: int = 3
     chunk: int = 1
     precondition: int | None = None
+    carry_memory: bool = True
 
     def __post_init__(self) -> None:
         if self.precondition is not None and self.precondition < 0:
@@ -422,10 +430,23 @@ def _zeros_variables(problem: FitProblem, dtype: Any) -> FitVariables:
 
 
 def _solve(
-    fn: Any, y: Any, args: Any, steps: int, opts: FitOptions, scale: Any = None
-) -> tuple[Any, SolveStats]:
+    fn: Any, y: Any, args: Any, steps: int, opts: FitOptions, scale: Any = None,
+    memory: Any = None,
+) -> tuple[Any, SolveStats]:  # fmt: skip
     return minimize(fn, y, args, method=opts.method, max_steps=steps, history=opts.history,
-                    rtol=opts.rtol, window=opts.window, scale=scale)  # fmt: skip
+                    rtol=opts.rtol, window=opts.window, scale=scale, memory=memory)  # fmt: skip
+
+
+def _empty_memory(v: FitVariables, opts: FitOptions) -> LBFGSMemory | None:
+    """No curvature pairs yet (the first annealing stage starts from the identity), or None
+    when ``opts.carry_memory`` is off or ``opts.method`` is not ``strong_wolfe_lbfgs`` (the
+    only method that takes and returns a memory)."""
+    if not opts.carry_memory or opts.method != "strong_wolfe_lbfgs":
+        return None
+    n = _ravel(v)[0].shape[0]
+    dt = _ravel(v)[0].dtype
+    z = jnp.zeros((opts.history, n), dt)
+    return LBFGSMemory(count=jnp.zeros((), jnp.int32), s=z, t=z)
 
 
 #: Variables whose curvature does not set their scale (:func:`curvature_scale`): the hand PCA
@@ -512,25 +533,34 @@ def _stage_range(
     lo: int,
     hi: int,
     opts: FitOptions,
-) -> tuple[FitVariables, tuple[Any, ...] | None]:
+    memory: LBFGSMemory | None = None,
+) -> tuple[FitVariables, LBFGSMemory | None, tuple[Any, ...] | None]:
     """Annealing stages ``lo … hi−1`` of one row, each run until its relative loss change over
-    ``opts.window`` iterations is ≤ ``opts.rtol`` or its cap is spent. Returns the variables
-    and per stage ``(start, end, steps, terms, overflow, capped)`` (None for an empty range)."""
+    ``opts.window`` iterations is ≤ ``opts.rtol`` or its cap is spent. Returns the variables,
+    the L-BFGS memory (``opts.carry_memory``: each solve starts from the pairs of the one
+    before; else None) and per stage ``(start, end, steps, terms, overflow, capped)`` (None
+    for an empty range)."""
     if hi <= lo:
-        return v, None
+        return v, memory, None
 
     def scale(v, w, problem, scaled):
         if not scaled:
             return None
         return curvature_scale(lambda y: objective(y, data, w, problem)[0], v)
 
-    def plain(v, w, problem, scaled):
-        fn = lambda y, args: objective(y, data, w, problem)  # noqa: E731
-        y, st = _solve(fn, v, None, opts.max_iters, opts, scale(v, w, problem, scaled))
-        capped = _capped(st, opts.max_iters)
-        return y, (st.initial_value, st.value, st.num_steps, st.aux, jnp.zeros((), bool), capped)
+    def keep(mem, st):
+        return None if mem is None else st.memory
 
-    def colliding(v, w, scaled):
+    def plain(vm, w, problem, scaled):
+        v, mem = vm
+        fn = lambda y, args: objective(y, data, w, problem)  # noqa: E731
+        y, st = _solve(fn, v, None, opts.max_iters, opts, scale(v, w, problem, scaled), mem)
+        capped = _capped(st, opts.max_iters)
+        return (y, keep(mem, st)), (st.initial_value, st.value, st.num_steps, st.aux,
+                                    jnp.zeros((), bool), capped)  # fmt: skip
+
+    def colliding(vm, w, scaled):
+        v, mem = vm
         fn = lambda y, pm: objective(y, data, w, problem, True, pm)  # noqa: E731
         sc = scale(v, w, problem, scaled)  # once per stage, from the objective without collision
         cap = opts.max_iters if opts.collision_iters is None else opts.collision_iters
@@ -544,9 +574,9 @@ def _stage_range(
             pm = pair_mesh(problem.model, pairs, coll.max_vertices)
             return pm, overflow | pm.overflow
 
-        def block(v):
+        def block(v, mem):
             pm, overflow = detect(v)
-            y, st = _solve(fn, v, pm, every, opts, sc)
+            y, st = _solve(fn, v, pm, every, opts, sc, mem)
             return y, st, overflow
 
         # blocks run while the last one stopped on its budget (the stage has not converged
@@ -556,19 +586,19 @@ def _stage_range(
             return (k < blocks) & ~done
 
         def body(c):
-            y, k, _, start, _, steps, _, ovf = c
-            y, st, o = block(y)
+            y, k, _, start, _, steps, _, ovf, mem = c
+            y, st, o = block(y, mem)
             start = jnp.where(k == 0, st.initial_value, start)
             return (y, k + 1, st.converged, start, st.value, steps + st.num_steps, st.aux,
-                    ovf | o)  # fmt: skip
+                    ovf | o, keep(mem, st))  # fmt: skip
 
-        shapes = jax.eval_shape(block, v)[1]
+        shapes = jax.eval_shape(block, v, mem)[1]
         zeros = lambda t: jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), t)  # noqa: E731
         init = (v, jnp.array(0), jnp.array(False), zeros(shapes.initial_value),
                 zeros(shapes.value), zeros(shapes.num_steps), zeros(shapes.aux),
-                jnp.array(False))  # fmt: skip
-        y, _, done, start, end, steps, aux, ovf = jax.lax.while_loop(cond, body, init)
-        return y, (start, end, steps, aux, ovf, ~done)
+                jnp.array(False), mem)  # fmt: skip
+        y, _, done, start, end, steps, aux, ovf, mem = jax.lax.while_loop(cond, body, init)
+        return (y, mem), (start, end, steps, aux, ovf, ~done)
 
     split = hi
     if opts.use_collision and problem.collision is not None and opts.collision_start is not None:
@@ -589,9 +619,9 @@ def _stage_range(
             step = lambda v, w, s=scaled: plain(v, w, problem, s)  # noqa: E731
         else:
             step = lambda v, w, s=scaled: colliding(v, w, s)  # noqa: E731
-        v, o = jax.lax.scan(step, v, sub(a, b))
+        (v, memory), o = jax.lax.scan(step, (v, memory), sub(a, b))
         outs.append(o)
-    return v, jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *outs)
+    return v, memory, jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *outs)
 
 
 def _finish(
@@ -645,7 +675,7 @@ def _fit_one(
     all stages, no search."""
     v, data, cam, depth = _start_row(problem, schedule, data, orient0, body0, opts)
     n = schedule.body.shape[0]
-    v, st = _stage_range(problem, schedule, data, v, 0, n, opts)
+    v, _, st = _stage_range(problem, schedule, data, v, 0, n, opts, _empty_memory(v, opts))
     loss = st[1][-1]
     return _finish(problem, v, cam, st, depth, jnp.zeros((), jnp.int32), loss[None], loss[None])
 
@@ -707,11 +737,12 @@ def _fit_persons_flat(
     start = jax.vmap(_start_row, in_axes=(None, None, 0, 0, 0, None))
     v, d, cam, depth = start(problem, schedule, d, orient, body, opts)
     ranged = jax.vmap(
-        lambda dd, vv, lo, hi: _stage_range(problem, schedule, dd, vv, lo, hi, opts),
-        in_axes=(0, 0, None, None),
+        lambda dd, vv, lo, hi, mm: _stage_range(problem, schedule, dd, vv, lo, hi, opts, mm),
+        in_axes=(0, 0, None, None, 0),
     )
+    mem = jax.vmap(lambda vv: _empty_memory(vv, opts))(v)
     if cut > 0:
-        v, first = ranged(d, v, 0, cut)
+        v, mem, first = ranged(d, v, 0, cut, mem)
         at_prune = _finite(first[1][:, -1]).reshape(p, k)
     else:
         first = None
@@ -719,8 +750,8 @@ def _fit_persons_flat(
     sel = jnp.argsort(at_prune, axis=1, stable=True)[:, :m]  # (P, M) hypothesis indices
     flat = (jnp.arange(p)[:, None] * k + sel).reshape(-1)  # (P·M,) row indices
     take = lambda t, i: jax.tree_util.tree_map(lambda x: x[i], t)  # noqa: E731
-    v, d = take(v, flat), take(d, flat)
-    v, rest = ranged(d, v, cut, n)
+    v, d, mem = take(v, flat), take(d, flat), take(mem, flat)
+    v, _, rest = ranged(d, v, cut, n, mem)
     final = _finite(rest[1][:, -1]).reshape(p, m)
     win = jnp.argmin(final, axis=1)  # (P,)
     win_hyp = jnp.take_along_axis(sel, win[:, None], axis=1)[:, 0]

@@ -33,6 +33,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
+import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 
@@ -41,6 +42,7 @@ __all__ = [
     "StrongWolfeLBFGS",
     "IterationBudget",
     "SolveStats",
+    "LBFGSMemory",
     "Method",
     "METHODS",
     "DEFAULT_METHOD",
@@ -135,6 +137,8 @@ class _StrongWolfeState(eqx.Module):
     ``alpha`` is the step of the trial point being evaluated (``y_eval = y + alpha p``);
     ``trial`` its 1-based index within the current search; ``stage`` is bracketing (Alg. 3.5),
     zoom (Alg. 3.6) or a forced re-evaluation of the best point after the search gave up.
+    ``warm``: the solve started from stored curvature pairs, so its first direction is a
+    quasi-Newton one and its first search starts from ``step_init`` too.
     """
 
     alpha: Float[Array, ""]
@@ -153,6 +157,7 @@ class _StrongWolfeState(eqx.Module):
     df_hi: Float[Array, ""]
     last_accept_wolfe: Bool[Array, ""]
     num_failed: Int[Array, ""]
+    warm: Bool[Array, ""]
 
 
 class StrongWolfe(optx.AbstractSearch):
@@ -171,7 +176,8 @@ class StrongWolfe(optx.AbstractSearch):
 
     The first search of a solve starts from ``α = step_init · min(1, 1/‖g‖₁)`` (the
     ``torch.optim.LBFGS`` choice: the first direction is ``−g`` and may be badly scaled),
-    later ones from ``α = step_init`` (the unit quasi-Newton step, N&W §7.2). Trial steps come
+    later ones, and the first one of a solve started from stored curvature pairs, from
+    ``α = step_init`` (the unit quasi-Newton step, N&W §7.2). Trial steps come
     from safeguarded cubic interpolation (N&W Eq. 3.59); extrapolation during bracketing is
     clipped to ``[α + 1.1 (α − α_prev), α + 10 (α − α_prev)]`` and ``alpha_max``, interpolation
     during zoom to the inner 80 % of the bracket, with bisection where the cubic has no
@@ -213,6 +219,7 @@ class StrongWolfe(optx.AbstractSearch):
             df_hi=z,
             last_accept_wolfe=jnp.array(False),
             num_failed=i0,
+            warm=jnp.array(False),
         )
 
     def step(
@@ -332,7 +339,7 @@ class StrongWolfe(optx.AbstractSearch):
         accept = first_step | forced | normal_accept | accept_now
 
         next_search_alpha = jnp.where(
-            first_step,
+            first_step & ~state.warm,
             self.step_init * jnp.minimum(1.0, 1.0 / jnp.maximum(_tree_l1(f_eval_info.grad), 1.0)),
             jnp.asarray(self.step_init, dtype),
         )
@@ -360,6 +367,7 @@ class StrongWolfe(optx.AbstractSearch):
             df_hi=new_hi[2],
             last_accept_wolfe=jnp.where(accept, wolfe_accept, state.last_accept_wolfe),
             num_failed=state.num_failed + jnp.where(accept & ~first_step & ~wolfe_accept, 1, 0),
+            warm=state.warm,
         )
         return next_alpha, accept, optx.RESULTS.successful, new_state
 
@@ -447,15 +455,24 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
         aux_struct: PyTree[jax.ShapeDtypeStruct],
         tags: frozenset[object],
     ) -> _SWLBFGSState:
-        """Zero history, identity inverse Hessian; the first step evaluates ``y0``."""
+        """Zero history and identity inverse Hessian, or, with ``options["memory"]`` (an
+        :class:`LBFGSMemory` in the solver's variables), the inverse-Hessian approximation of
+        those curvature pairs; the first step evaluates ``y0``."""
         f = jnp.zeros(f_struct.shape, f_struct.dtype)
         grad = jtu.tree_map(jnp.zeros_like, y)
         f_info, hessian_update_state = self.init_hessian(y, f, grad)
+        memory = options.get("memory") if options else None
+        search_state = self.search.init(y, eqx.filter_eval_shape(lambda: f_info))
+        if memory is not None:
+            f_info, hessian_update_state = self._replay(y, f, grad, hessian_update_state,
+                                                        memory)  # fmt: skip
+            if isinstance(search_state, _StrongWolfeState):
+                search_state = eqx.tree_at(lambda t: t.warm, search_state, memory.count > 0)
         f_info_struct = eqx.filter_eval_shape(lambda: f_info)
         return _SWLBFGSState(
             first_step=jnp.array(True),
             y_eval=y,
-            search_state=self.search.init(y, f_info_struct),
+            search_state=search_state,
             f_info=f_info,
             aux=jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct),
             descent_state=self.descent.init(y, f_info_struct),
@@ -466,6 +483,33 @@ class StrongWolfeLBFGS(optx.AbstractLBFGS):
             f_start=f,
             f_window=jnp.full((self.window,), jnp.inf, f_struct.dtype),
         )
+
+    def _replay(self, y: Array, f: Scalar, grad: Array, update_state: Any,
+                memory: LBFGSMemory) -> tuple[Any, Any]:  # fmt: skip
+        """The L-BFGS state of stored pairs ``(s_i, t_i)``: optimistix's inverse-Hessian
+        ring buffers (Byrd, Nocedal & Schnabel 1994, Alg. 4.1, the two-loop recursion of N&W
+        Alg. 7.4) set to the pairs, with ``ρ_i = 1/(s_iᵀt_i)`` (0 in empty slots, which then
+        contribute nothing), and the operator built the way optimistix's update builds it (the
+        same traced function, so the loop carry keeps its structure). optimistix 0.1.0 (pinned)
+        has no public constructor for it; its state fields and operator function are used."""
+        from optimistix._solver.limited_memory_bfgs import _lbfgs_inverse_hessian_operator_fn
+
+        st, t = memory.s.astype(y.dtype), memory.t.astype(y.dtype)
+        inner = jnp.sum(st * t, axis=1)
+        ok = inner > jnp.finfo(inner.dtype).eps
+        rho = jnp.where(ok, 1.0 / jnp.where(ok, inner, 1.0), 0.0)
+        state = eqx.tree_at(
+            lambda q: (q.index_start, q.y_diff_history, q.grad_diff_history, q.inner_history),
+            update_state,
+            (jnp.asarray(memory.count, update_state.index_start.dtype), st, t,
+             rho.astype(update_state.inner_history.dtype)),
+        )  # fmt: skip
+        operator = lx.FunctionLinearOperator(
+            lambda v: _lbfgs_inverse_hessian_operator_fn(v, state),
+            jax.eval_shape(lambda: y),
+            tags=lx.positive_semidefinite_tag,
+        )
+        return optx.FunctionInfo.EvalGradHessianInv(f, grad, operator), state
 
     def step(
         self,
@@ -628,6 +672,20 @@ class IterationBudget(optx.AbstractMinimiser):
 # --------------------------------------------------------------------------------------------
 
 
+class LBFGSMemory(eqx.Module):
+    """The curvature pairs of an L-BFGS solve (N&W §7.2): ``s_i = y_{i+1} − y_i`` and
+    ``t_i = ∇f(y_{i+1}) − ∇f(y_i)`` of its last ``H`` accepted steps, in the flat variables of
+    :func:`minimize` (the leaves of ``y`` concatenated, unscaled). Ring buffers: slot
+    ``i % H`` holds the pair of update ``i``; ``count`` (int32) updates were made (slots of updates
+    not made are zero). :func:`minimize` returns one (``SolveStats.memory``) and can start
+    from one (``memory=``): the next solve's first direction is then ``−H∇f`` with ``H`` the
+    inverse-Hessian approximation of these pairs instead of the identity."""
+
+    count: Int[Array, ""]
+    s: Float[Array, "H n"]
+    t: Float[Array, "H n"]
+
+
 class SolveStats(eqx.Module):
     """Per-solve statistics returned by :func:`minimize` (batched along with ``y``).
 
@@ -639,6 +697,7 @@ class SolveStats(eqx.Module):
     - ``converged``: stopped by the tolerance test, not by the budget.
     - ``result``: ``optx.RESULTS`` (``successful`` also when the iteration budget was spent;
       ``nonlinear_max_steps_reached`` when ``max_evals`` ran out first; ``nonfinite``).
+    - ``memory``: the final :class:`LBFGSMemory` (``strong_wolfe_lbfgs`` only, else None).
     """
 
     value: Float[Array, ""]
@@ -648,6 +707,7 @@ class SolveStats(eqx.Module):
     num_evals: Int[Array, ""]
     converged: Bool[Array, ""]
     result: optx.RESULTS
+    memory: LBFGSMemory | None = None
 
 
 def _ravel(tree: PyTree[Array]) -> tuple[Array, Callable[[Array], PyTree[Array]]]:
@@ -702,6 +762,7 @@ def minimize(
     atol: float = 1e-9,
     window: int = 1,
     scale: PyTree[Array] | None = None,
+    memory: LBFGSMemory | None = None,
 ) -> tuple[PyTree[Array], SolveStats]:
     """Minimise ``fn(y, args)`` over a pytree ``y`` with a fixed iteration budget (one stage).
 
@@ -724,6 +785,11 @@ def minimize(
     then works on ``z = y / scale`` (diagonal preconditioning, a change of variables: the
     minimiser is the same, the path and the convergence speed are not; the gradient test is on
     ``∇_z f = scale · ∇_y f``). ``None``: no scaling.
+
+    ``memory``: curvature pairs to start from (:class:`LBFGSMemory`, e.g. the previous
+    stage's ``SolveStats.memory``; ``strong_wolfe_lbfgs`` only, ``history`` pairs of the
+    variables' size); ``None``: the identity. With ``scale`` the pairs are mapped into the
+    scaled variables (``s/scale``, ``t·scale``; ``sᵀt`` unchanged) and back.
 
     ``history`` is the L-BFGS memory (unused by the dense ``optx_bfgs``). Returns the last
     accepted ``y`` (same structure and dtype as ``y0``) and :class:`SolveStats`. The default
@@ -755,6 +821,16 @@ def minimize(
         s = s.astype(y0.dtype)
         y0 = y0 / s
         unravel = lambda x: unravel_y(x * s)  # noqa: E731
+    if memory is not None:
+        if method != "strong_wolfe_lbfgs":
+            raise ValueError(f"memory= needs method 'strong_wolfe_lbfgs', got {method!r}")
+        if memory.s.shape != (history, y0.shape[0]):
+            raise ValueError(f"memory holds pairs of shape {memory.s.shape}, the solve needs "
+                             f"{(history, y0.shape[0])} (history, variables)")  # fmt: skip
+        ms, mt = memory.s.astype(y0.dtype), memory.t.astype(y0.dtype)
+        if scale is not None:
+            ms, mt = ms / s, mt * s
+        memory = LBFGSMemory(count=memory.count, s=ms, t=mt)
     fn_aux: Callable = lambda x, a: fn_tree(unravel(x), a)  # noqa: E731
 
     if method == "jaxopt_lbfgs_zoom":
@@ -793,6 +869,7 @@ def minimize(
             has_aux=True,
             max_steps=max_evals,
             throw=False,
+            options=None if memory is None else {"memory": memory},
         )
         y = sol.value
         converged = sol.state.terminate
@@ -809,7 +886,15 @@ def minimize(
         unset = (sol.state.num_accepted_steps == 0) & (sol.result == optx.RESULTS.nonfinite)
         value = jnp.where(unset, jnp.nan, value)
         initial = jnp.where(unset, jnp.nan, initial)
+        hus = sol.state.hessian_update_state
+        ms, mt = hus.y_diff_history, hus.grad_diff_history
+        if scale is not None:
+            ms, mt = ms * s, mt / s
+        memory_out: LBFGSMemory | None = LBFGSMemory(
+            count=hus.index_start.astype(jnp.int32), s=ms, t=mt
+        )
     else:
+        memory_out = None
         value, aux = fn_aux(y, args)
         initial = fn_aux(y0, args)[0]
     result = optx.RESULTS.where(jnp.isfinite(value), result, optx.RESULTS.nonfinite)
@@ -822,5 +907,6 @@ def minimize(
         num_evals=jnp.asarray(num_evals),
         converged=jnp.asarray(converged),
         result=result,
+        memory=memory_out,
     )
     return y, stats

@@ -9,13 +9,17 @@ from benchmarks.convergence import _parse_config
 
 
 def test_convergence_config_fields():
-    default_iters = jsmplx.FitOptions().max_iters
-    assert _parse_config("60:30") == (60, 30, 2, None, default_iters)
-    assert _parse_config("1000:100:4") == (1000, 100, 4, None, default_iters)
-    assert _parse_config("60:30:2:p3") == (60, 30, 2, 3, default_iters)
-    assert _parse_config("60:30:2:m100") == (60, 30, 2, None, 100)
-    assert _parse_config("60:30:m100:p0") == (60, 30, 2, 0, 100)
-    for bad in ("60", "60:30:2:1", "60:p3:30", "60:30:p3:p4", "60:30:mx"):
+    d = jsmplx.FitOptions()
+    it, cm = d.max_iters, d.carry_memory
+    assert _parse_config("60:30") == (60, 30, 2, None, it, cm)
+    assert _parse_config("1000:100:4") == (1000, 100, 4, None, it, cm)
+    assert _parse_config("60:30:2:p3") == (60, 30, 2, 3, it, cm)
+    assert _parse_config("60:30:2:m100") == (60, 30, 2, None, 100, cm)
+    assert _parse_config("60:30:m100:p0") == (60, 30, 2, 0, 100, cm)
+    assert _parse_config("60:30:2:c0") == (60, 30, 2, None, it, False)
+    assert _parse_config("60:30:c1:m100") == (60, 30, 2, None, 100, True)
+    for bad in ("60", "60:30:2:1", "60:p3:30", "60:30:p3:p4", "60:30:mx", "60:30:c0:c1",
+                "60:c0:30", "60:30:c2", "60:30:c"):
         with pytest.raises(ValueError):
             _parse_config(bad)
 

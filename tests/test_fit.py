@@ -438,6 +438,24 @@ def test_curvature_scale_is_jacobi_scaling_of_the_stage_objective(model, batch):
                                got, rtol=1e-12)  # fmt: skip
 
 
+def test_carried_memory_changes_only_the_stages_after_the_first(batched_result):
+    """``FitOptions(carry_memory=True)`` (the default) against ``False``: the camera stage and
+    stage 1 start from the identity in both (same losses up to round-off); from stage 2 on each
+    stage starts from the pairs of the one before, so its iterates differ; no stage increases
+    its loss; and a row fitted alone equals the same row in the batch (the memory is per
+    row; ``test_vmap_batch_equals_per_row`` checks the other rows)."""
+    problem, data, orient, res = batched_result
+    opts = OPTS
+    assert opts.carry_memory
+    ref = fit_rows(problem, default_schedule(), data, orient,
+                   dataclasses.replace(OPTS, carry_memory=False))  # fmt: skip
+    a, b = np.asarray(res.stage_losses), np.asarray(ref.stage_losses)
+    np.testing.assert_allclose(a[:, :2], b[:, :2], rtol=1e-9)  # camera + stage 1
+    assert np.all(np.abs(a[:, 2:] - b[:, 2:]) > 1e-9 * np.abs(b[:, 2:]))
+    assert np.all(a <= np.asarray(res.stage_start) * (1 + 1e-6))
+    assert np.all(np.asarray(ref.stage_losses) <= np.asarray(ref.stage_start) * (1 + 1e-6))
+
+
 def test_preconditioned_stages_from_the_pruning_stage(batched_result):
     """``FitOptions(precondition=3)``: stages 1–3 are the unscaled ones (the same losses up to
     round-off), stages 4–5 run in scaled variables (other iterates), no stage increases its

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import jsmplx
 from jsmplx import _write
 from jsmplx._config import ConfigError, FitConfig, config_from_dict, load_config
 from jsmplx._data import image_size, make_batches, scan_data_folder, select_gender
@@ -554,6 +555,21 @@ def test_config_precondition_from_reaches_the_fit_options() -> None:
     assert FitConfig().precondition_from == 0
     with pytest.raises(ConfigError, match=r"x.yaml: precondition_from must be in 0\.\.5"):
         config_from_dict({"precondition_from": 6}, "x.yaml")
+
+
+def test_config_carry_memory_reaches_the_fit_options() -> None:
+    """``carry_memory`` (on by default) becomes ``FitOptions.carry_memory``; a value that is not
+    true/false is refused with the file's name."""
+    from jsmplx._engine import make_engine
+    from jsmplx._pipeline import EngineOptions
+
+    for value, expect in (("false", False), (True, True)):
+        cfg, _ = config_from_dict({"carry_memory": value, "interpenetration": False})
+        opts = make_engine(EngineOptions(cfg, "neutral", None, None, 118, 1)).fit_options
+        assert opts.carry_memory is expect
+    assert FitConfig().carry_memory and jsmplx.FitOptions().carry_memory
+    with pytest.raises(ConfigError, match="x.yaml: carry_memory must be true/false"):
+        config_from_dict({"carry_memory": "sometimes"}, "x.yaml")
 
 
 def test_config_file_errors(tmp_path: pathlib.Path) -> None:

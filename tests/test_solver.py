@@ -14,6 +14,7 @@ import pytest
 from jsmplx._solver import (
     METHODS,
     IterationBudget,
+    LBFGSMemory,
     StrongWolfe,
     StrongWolfeLBFGS,
     minimize,
@@ -470,3 +471,62 @@ def test_diagonal_scaling_of_a_badly_scaled_bowl() -> None:
     assert int(st.num_steps) <= 5
     raw_gap = max(float(jnp.max(jnp.abs(y_raw[k] - c[k]))) for k in c)
     assert raw_gap > 1e-2, raw_gap  # the unscaled solve is what the scaling is for
+
+
+@pytest.mark.parametrize("split", [(5, 7), (12, 8), (3, 20)])
+def test_memory_continues_a_solve_exactly(split: tuple[int, int]) -> None:
+    """A solve of a + b iterations is the same as a solve of a iterations followed by one of b
+    that starts from its curvature pairs (``SolveStats.memory``): the second solve's first
+    direction is the L-BFGS one and its first trial the unit step. Without the pairs the second
+    solve restarts from ``−∇f`` and ends elsewhere. Also with ``H`` not yet full (a < 10) and
+    after the ring has wrapped (a = 12). Float64, no stopping test."""
+    a, b = split
+    y0 = jnp.linspace(-1.2, 1.0, 10)
+    kw = dict(rtol=0.0, atol=0.0)
+    y_all, s_all = minimize(rosenbrock, y0, max_steps=a + b, **kw)
+    y_a, s_a = minimize(rosenbrock, y0, max_steps=a, **kw)
+    assert int(s_a.memory.count) == a and s_a.memory.s.shape == (10, 10)
+    y_b, s_b = minimize(rosenbrock, y_a, max_steps=b, memory=s_a.memory, **kw)
+    np.testing.assert_allclose(y_b, y_all, rtol=1e-12, atol=1e-12)
+    assert float(s_b.value) == pytest.approx(float(s_all.value), rel=1e-12)
+    y_cold, _ = minimize(rosenbrock, y_a, max_steps=b, **kw)
+    assert float(jnp.max(jnp.abs(y_cold - y_all))) > 1e-3
+
+
+def test_memory_is_kept_in_the_unscaled_variables() -> None:
+    """With ``scale`` the pairs are stored for ``y`` (``s·scale``, ``t/scale``) and mapped
+    back on entry: a scaled solve continued from its memory equals the longer scaled solve,
+    and the stored pairs are differences of the unscaled iterates (the last ``s`` is the last
+    step in ``y``)."""
+    y0 = jnp.linspace(-1.2, 1.0, 10)
+    sc = jnp.linspace(0.5, 2.0, 10)
+    kw = dict(rtol=0.0, atol=0.0, scale=sc)
+    y_all, _ = minimize(rosenbrock, y0, max_steps=12, **kw)
+    y_a, s_a = minimize(rosenbrock, y0, max_steps=6, **kw)
+    y_5, _ = minimize(rosenbrock, y0, max_steps=5, **kw)
+    np.testing.assert_allclose(s_a.memory.s[5], y_a - y_5, rtol=1e-9, atol=1e-12)
+    y_b, _ = minimize(rosenbrock, y_a, max_steps=6, memory=s_a.memory, **kw)
+    np.testing.assert_allclose(y_b, y_all, rtol=1e-12, atol=1e-12)
+
+
+def test_memory_under_vmap_and_bad_memory() -> None:
+    """Per-row memories under ``jit(vmap)`` equal the per-row solves; an empty memory
+    (count 0, zero pairs) is the identity start; a memory of the wrong size or for another
+    method is refused with a message."""
+    y0 = jnp.stack([rosen_start(6), jnp.linspace(-1.0, 0.5, 6)])
+    mems = []
+    for r in range(2):
+        mems.append(minimize(rosenbrock, y0[r], max_steps=4 + 3 * r, rtol=0.0)[1].memory)
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *mems)
+    run = jax.jit(jax.vmap(lambda y, m: minimize(rosenbrock, y, max_steps=6, memory=m)[0]))
+    out = run(y0, stacked)
+    for r in range(2):
+        one = minimize(rosenbrock, y0[r], max_steps=6, memory=mems[r])[0]
+        np.testing.assert_allclose(out[r], one, rtol=1e-10)
+    empty = LBFGSMemory(count=jnp.array(0), s=jnp.zeros((10, 6)), t=jnp.zeros((10, 6)))
+    np.testing.assert_array_equal(minimize(rosenbrock, y0[0], max_steps=9, memory=empty)[0],
+                                  minimize(rosenbrock, y0[0], max_steps=9)[0])  # fmt: skip
+    with pytest.raises(ValueError, match="pairs of shape"):
+        minimize(rosenbrock, y0[0], memory=mems[0], history=5)
+    with pytest.raises(ValueError, match="needs method 'strong_wolfe_lbfgs'"):
+        minimize(rosenbrock, y0[0], memory=mems[0], method="optx_lbfgs")
