@@ -149,6 +149,9 @@ def main(argv: list[str] | None = None) -> dict:
                     "1000 px, f = 5000) instead of the evaluation set")  # fmt: skip
     ap.add_argument("--oracle", type=int, default=0,
                     help="also fit each of the first K hypotheses as its own row (0: off)")
+    ap.add_argument("--no-carry", action="store_true",
+                    help="restart the L-BFGS memory at every stage (FitOptions.carry_memory "
+                    "off; the baseline of that option)")
     args = ap.parse_args(argv)
     n = args.frames or (4 if args.quick else 12)
     iters = args.iters or (10 if args.quick else 30)
@@ -161,7 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
     v_rest = np.asarray(model.v_template)
     j_rest = np.asarray(model.j_regressor) @ v_rest
     hip_ids = keypoints.lateral_hip_vertices(v_rest, j_rest)
-    opts = fit_options(iters, use_collision=False)
+    opts = fit_options(iters, use_collision=False, carry_memory=not args.no_carry)
     problem = jsmplx.make_problem(model, prior)
 
     def run(targets: np.ndarray, prob: jsmplx.FitProblem, fmt: str | None = None) -> np.ndarray:
@@ -220,6 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
               "EVERYDAY_POSES`; 1000×1000 px, f = 5000 px)" if args.everyday else
               f"{n} synthetic frames of the fixed evaluation set (seed {args.seed}, focal "
               f"lengths {sorted(set(es.focal_lengths.tolist()))} px, 640×640)")  # fmt: skip
+    memory = "carried across stages" if opts.carry_memory else "restarted at every stage"
     body = (
         f"{frames[0].upper()}{frames[1:]}, procedural body (official "
         f"size), float32, demo VPoser, no collision term, {budget}. "
@@ -227,7 +231,8 @@ def main(argv: list[str] | None = None) -> dict:
         f"COCO-18 hips on the hip surface, vertices {hip_ids}), projected exactly; the surface "
         f"hips are fitted to those vertices (weight {keypoints.SURFACE_HIP_WEIGHT}); weight of "
         f"the mid-hip derived from two hips: {keypoints.MIDHIP_WEIGHT}; search: "
-        f"{opts.hypotheses} hypotheses, {opts.keep} kept after stage {opts.prune_after}. "
+        f"{opts.hypotheses} hypotheses, {opts.keep} kept after stage {opts.prune_after}; "
+        f"L-BFGS memory {memory}. "
         "Per-frame errors vary a lot (depth "
         "ambiguities of single views), so the table also gives the median and the paired "
         "per-frame difference to the OpenPose path.\n\n" + "\n".join(lines) + "\n\n" + oracle +

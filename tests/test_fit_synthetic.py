@@ -12,7 +12,7 @@ collision-off programs):
 - sharded against unsharded: ``fit()`` over two devices against :func:`fit_persons` on one;
 - the collision term: active in its stages; pairs with and without it recorded.
 
-Thresholds are the measured values times about 1.5 (cited where asserted).
+Thresholds are the measured values times 1.25–1.5 (cited where asserted).
 """
 
 from __future__ import annotations
@@ -109,13 +109,16 @@ def _body_error_mm(joints, gt):
 def test_accuracy_against_ground_truth_and_mean_pose(run):
     err = _body_error_mm(run["full_joints"], run["gt"])
     base = _body_error_mm(np.broadcast_to(run["rest"], run["gt"].shape), run["gt"])
-    # measured (float32, defaults, these 8 frames, 2026-12-16 15:25, the sharded fit compiled
-    # once): body PA-MPJPE median 50.2 mm, max 127.2 mm; the mean pose: median 188.5 mm;
-    # median 2D body reprojection 3.16 px (the earlier eager sharded call: 49.6, 129.4, 3.69)
-    assert np.median(err) < 1.5 * 50.2, err
-    assert err.max() < 1.5 * 127.2, err
+    # measured (float32, defaults, these 8 frames, the sharded fit compiled once): body
+    # PA-MPJPE median 50.2 mm, max 127.2 mm, median 2D body reprojection 3.16 px (2026-12-16
+    # 15:25); with the L-BFGS memory carried across stages, on an AVX2 AMD EPYC (2026-12-22):
+    # 50.7 mm, 141.9 mm (one frame in a wrong basin; basins move with the CPU) and 3.74 px; the
+    # mean pose: median 188.5 mm. Median and reprojection are asserted at 1.25x the latest
+    # measurement, the basin-bound maximum at 1.5x.
+    assert np.median(err) < 1.25 * 50.7, err
+    assert err.max() < 1.5 * 141.9, err
     assert np.median(err) < 0.5 * np.median(base), (err, base)
-    assert np.median(run["px"]) < 1.5 * 3.16, run["px"]
+    assert np.median(run["px"]) < 1.25 * 3.74, run["px"]
     # every stage ends at or below its start; the winner has the lowest final loss
     assert np.all(run["losses"] <= run["starts"] * (1 + 1e-6))
     np.testing.assert_array_equal(run["loss"], np.min(run["hyp_losses"], axis=1))
@@ -138,7 +141,8 @@ def test_sharded_fit_is_close_to_one_device_fit(run):
     :func:`fit_persons` on one device: a different compiled program, so different round-off
     and, with near-equal losses, other winners. Measured: body PA-MPJPE differences 0.6–4.8
     mm over the 4 persons with chunks of 4, 0.1–3.9 mm with one-person chunks, 0.1–4.0 mm
-    with the sharded call compiled once (asserted: under 1.5 × 4.8 mm)."""
+    with the sharded call compiled once, 0.04–1.8 mm with the L-BFGS memory carried across
+    stages (2026-12-22; asserted: under 1.5 × 4.8 mm, the largest measured)."""
     e_sh = _body_error_mm(run["full_joints"][:4], run["gt"][:4])
     e_one = _body_error_mm(run["one_joints"], run["gt"][:4])
     assert np.abs(e_sh - e_one).max() < 1.5 * 4.8, (e_sh, e_one)
@@ -147,7 +151,8 @@ def test_sharded_fit_is_close_to_one_device_fit(run):
 def test_collision_term_is_active_in_its_stages(run):
     """The collision term enters stages 4 and 5 only. Measured on these frames, intersecting
     triangle pairs of the final meshes (BVH detector, checked against the all-pairs oracle in
-    test_collision.py): 441 with the term, 582 without (2026-12-16 15:25); an earlier run,
+    test_collision.py): 441 with the term, 582 without (2026-12-16 15:25); 198 with, 566
+    without, with the L-BFGS memory carried across stages (2026-12-22); an earlier run,
     whose sharded program differed only in round-off, had 458 with and 417 without. Under the
     current defaults (60 iterations per collision stage, the winner chosen by the loss) the
     reduction is not stable, so this test asserts only that the term acts (README, "Collision
