@@ -443,9 +443,8 @@ def _empty_memory(v: FitVariables, opts: FitOptions) -> LBFGSMemory | None:
     only method that takes and returns a memory)."""
     if not opts.carry_memory or opts.method != "strong_wolfe_lbfgs":
         return None
-    n = _ravel(v)[0].shape[0]
-    dt = _ravel(v)[0].dtype
-    z = jnp.zeros((opts.history, n), dt)
+    flat = _ravel(v)[0]
+    z = jnp.zeros((opts.history, flat.shape[0]), flat.dtype)
     return LBFGSMemory(count=jnp.zeros((), jnp.int32), s=z, t=z)
 
 

@@ -442,8 +442,8 @@ def test_carried_memory_changes_only_the_stages_after_the_first(batched_result):
     """``FitOptions(carry_memory=True)`` (the default) against ``False``: the camera stage and
     stage 1 start from the identity in both (same losses up to round-off); from stage 2 on each
     stage starts from the pairs of the one before, so its iterates differ; no stage increases
-    its loss; and a row fitted alone equals the same row in the batch (the memory is per
-    row; ``test_vmap_batch_equals_per_row`` checks the other rows)."""
+    its loss. (That a row fitted alone equals the same row in the batch with the memory
+    carried is ``test_vmap_batch_equals_per_row``'s check: ``OPTS`` carries it.)"""
     problem, data, orient, res = batched_result
     opts = OPTS
     assert opts.carry_memory
