@@ -45,8 +45,13 @@ class BackendChoices:
     batch_size: int
 
 
-_CPU = BackendChoices("cpu", "map", 2048, 8)
-_ACCEL = BackendChoices("gpu", "vmap", 2048, 256)
+# Pair capacity: 256 on every backend, the value of every fit measured in benchmarks/RESULTS.md.
+# The command line had 2048 until 2026-12-22: the penalty is evaluated on every slot, so its fits
+# took 1.5-1.7x as long per person as jsmplx.fit's with 256 ("Shared inputs copied once per fit,
+# and the command line's pair capacity"), while at most max_vertices = 512 distinct corner
+# vertices are posed for the penalty, so the extra slots held few pairs that were kept.
+_CPU = BackendChoices("cpu", "map", 256, 8)
+_ACCEL = BackendChoices("gpu", "vmap", 256, 256)
 
 
 def backend_choices(backend: str | None = None) -> BackendChoices:
@@ -76,7 +81,9 @@ def collision_batching(backend: str | None = None) -> str:
 
 def collision_capacity(backend: str | None = None) -> int:
     """Intersecting triangle pairs kept per mesh and detection (the reference keeps up to 128
-    per triangle; a fitted body rarely has more than a few hundred pairs in all)."""
+    per triangle; a fitted body rarely has more than a few hundred pairs in all): the default
+    of :func:`jsmplx.self_collision`, so ``jsmplx fit`` and :func:`jsmplx.fit` fit the same
+    problem."""
     return backend_choices(backend).collision_capacity
 
 

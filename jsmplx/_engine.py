@@ -33,7 +33,8 @@ __all__ = ["SMPLifyXEngine", "make_engine", "COLLISION_CAPACITY"]
 
 #: Intersecting triangle pairs kept per mesh and evaluation on the CPU (the reference keeps up to
 #: 128 per triangle; a fitted body rarely has more than a few hundred pairs in all); the value
-#: used is :func:`jsmplx._backend.collision_capacity` of the running backend.
+#: used is :func:`jsmplx._backend.collision_capacity` of the running backend, through the
+#: default of :func:`jsmplx.self_collision` (the same set-up as :func:`jsmplx.fit`).
 COLLISION_CAPACITY = _backend.collision_capacity("cpu")
 
 
@@ -96,7 +97,6 @@ class SMPLifyXEngine:
         if cfg.interpenetration:
             collision = self_collision(
                 self.model,
-                max_collisions=_backend.collision_capacity(),
                 sigma=cfg.df_cone_height,
                 penalize_outside=cfg.penalize_outside,
             )

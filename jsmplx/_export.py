@@ -36,7 +36,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _backend
 
-__all__ = ["set_cache_dir", "cache_dir", "call_fit_program", "source_digest"]
+__all__ = ["set_cache_dir", "cache_dir", "call_fit_program", "replicate", "source_digest"]
 
 _DIR: pathlib.Path | None = None
 _LOADED: dict[str, Any] = {}  # digest -> deserialised program, for this process
@@ -78,6 +78,19 @@ def _result_from_tree(tree: dict[str, Any]) -> Any:
 
     rest = {k: v for k, v in tree.items() if k != "variables"}
     return FitResult(variables=FitVariables(**tree["variables"]), **rest)
+
+
+def replicate(tree: Any, devices: Sequence[Any]) -> Any:
+    """The array leaves of ``tree`` (a fit's model, prior, schedule and hypotheses: 218 MB for
+    the embedded body with collision) copied to every device of ``devices`` once, for all the
+    chunks of a fit. Passed unreplicated, they were copied again at every call of the sharded
+    program: about 0.1 s a call on two host devices (RESULTS.md, "Shared inputs copied once
+    per fit"). One device: ``tree`` unchanged."""
+    if len(devices) < 2:
+        return tree
+    rep = NamedSharding(Mesh(np.asarray(devices), ("batch",)), PartitionSpec())
+    shared, static = eqx.partition(tree, eqx.is_array)
+    return eqx.combine(jax.device_put(shared, rep), static)
 
 
 def call_fit_program(
@@ -144,7 +157,9 @@ def _program(
         fn = _over_devices(body, mesh)
         rep = NamedSharding(mesh, PartitionSpec())
         dyn = NamedSharding(mesh, PartitionSpec("batch"))
-    args = ([x if rep is None else jax.device_put(x, rep) for x in s_leaves], d_leaves)
+    # the shared leaves come replicated from jsmplx._fit.fit (:func:`replicate`); others are put
+    args = ([x if rep is None or getattr(x, "sharding", None) == rep else jax.device_put(x, rep)
+             for x in s_leaves], d_leaves)  # fmt: skip
     exp = _LOADED.get(digest)
     if exp is None and path.is_file():
         try:

@@ -30,7 +30,7 @@ from jaxtyping import Array, Float
 from . import _backend
 from . import collision as _collision
 from ._camera import estimate_depth
-from ._export import call_fit_program
+from ._export import call_fit_program, replicate
 from ._forward import forward
 from ._model import SMPLXModel
 from ._objective import (
@@ -238,7 +238,7 @@ class SelfCollision(eqx.Module):
 def self_collision(
     model: SMPLXModel,
     *,
-    max_collisions: int = 256,
+    max_collisions: int | None = None,
     max_vertices: int = 512,
     sigma: float = 1e-4,
     penalize_outside: bool = True,
@@ -247,7 +247,11 @@ def self_collision(
 ) -> SelfCollision:
     """Collision set-up of a model: face parts from the skinning weights (or a given
     ``(segm, parents)`` segmentation), parents from the kinematic tree. ``margin`` (m) also
-    reports pairs closer than it, for reuse while the mesh moves between detections."""
+    reports pairs closer than it, for reuse while the mesh moves between detections.
+    ``max_collisions`` defaults to the backend's pair capacity
+    (:func:`jsmplx._backend.collision_capacity`, 256), which the command line uses too."""
+    if max_collisions is None:
+        max_collisions = _backend.collision_capacity()
     if segmentation is None:
         parts = _collision.face_parts_from_weights(
             np.asarray(model.faces), np.asarray(model.lbs_weights)
@@ -918,6 +922,7 @@ def fit(
     focal = np.broadcast_to(np.asarray(focal_lengths, np.float64), (p,))
     data, valid = _host_frames(targets, sizes, focal, dtype)  # padded on the host below
     devices = jax.local_devices()
+    problem, schedule, hyp = replicate((problem, schedule, hyp), devices)
     unit = max(1, options.chunk) * len(devices)
     chunks: list[Any] = []
     in_flight: list[tuple[Any, int]] = []  # dispatched calls not yet read back (at most 2)

@@ -572,6 +572,26 @@ def test_config_carry_memory_reaches_the_fit_options() -> None:
         config_from_dict({"carry_memory": "sometimes"}, "x.yaml")
 
 
+def test_command_line_engine_fits_the_problem_of_jsmplx_fit() -> None:
+    """With the default config, the command line's engine fits what :func:`jsmplx.fit` fits by
+    default, on which every accuracy and time in benchmarks/RESULTS.md was measured: the same
+    fit options and the same collision set-up (pair capacity, posed vertices, cone, buffers,
+    face parts). Until 2026-12-22 the engine kept 2048 pairs per mesh against the API's 256,
+    and its fits took 1.5-1.7x as long per person."""
+    from jsmplx._engine import make_engine
+    from jsmplx._pipeline import EngineOptions
+
+    eng = make_engine(EngineOptions(FitConfig(), "neutral", None, None, 118, 1))
+    assert eng.fit_options == jsmplx.FitOptions()
+    mine, api = eng.problem.collision, jsmplx.self_collision(eng.model)
+    static = ("max_collisions", "max_vertices", "sigma", "penalize_outside", "margin",
+              "node_capacity", "max_pairs", "max_candidates")  # fmt: skip
+    assert {k: getattr(mine, k) for k in static} == {k: getattr(api, k) for k in static}
+    assert mine.max_collisions == jsmplx.backend_choices().collision_capacity
+    for k in ("faces", "face_parts", "part_parents", "part_bits"):
+        np.testing.assert_array_equal(np.asarray(getattr(mine, k)), np.asarray(getattr(api, k)))
+
+
 def test_config_file_errors(tmp_path: pathlib.Path) -> None:
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "none.yaml")
