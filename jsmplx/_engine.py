@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from . import _backend, keypoints, openpose
+from . import keypoints, openpose
 from . import vposer as _vposer
 from ._camera import project
 from ._config import FitConfig
@@ -29,13 +29,7 @@ from .priors import load_gmm
 #: would each load a small program of their own)
 _project = jax.jit(project)
 
-__all__ = ["SMPLifyXEngine", "make_engine", "COLLISION_CAPACITY"]
-
-#: Intersecting triangle pairs kept per mesh and evaluation on the CPU (the reference keeps up to
-#: 128 per triangle; a fitted body rarely has more than a few hundred pairs in all); the value
-#: used is :func:`jsmplx._backend.collision_capacity` of the running backend, through the
-#: default of :func:`jsmplx.self_collision` (the same set-up as :func:`jsmplx.fit`).
-COLLISION_CAPACITY = _backend.collision_capacity("cpu")
+__all__ = ["SMPLifyXEngine", "make_engine"]
 
 
 def _model_path(options: EngineOptions) -> pathlib.Path:

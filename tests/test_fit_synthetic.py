@@ -54,6 +54,15 @@ _SCRIPT = textwrap.dedent(
     b1 = run(np.array([n - 1]))                    # batch of 1 (padded)
     coll = self_collision(model)
     problem = make_problem(model, prior, collision=coll)
+    import equinox as eqx
+    from jsmplx._export import replicate
+    arrays = lambda tree: jax.tree_util.tree_leaves(eqx.filter(tree, eqx.is_array))
+    src, dst = arrays(problem), arrays(replicate(problem, jax.devices()))
+    both = set(jax.devices())
+    rep_ok = np.array(
+        [len(src) == len(dst) > 0, replicate(problem, jax.devices()[:1]) is problem]
+        + [d.sharding.is_fully_replicated and d.sharding.device_set == both
+           and np.array_equal(np.asarray(a), np.asarray(d)) for a, d in zip(src, dst)])
     sched = default_schedule(jnp.float32)
     opts = FitOptions().for_schedule(sched)
     data, _ = prepare_frames(t[:4], sizes[:4], focal[:4], np.float32)
@@ -81,7 +90,7 @@ _SCRIPT = textwrap.dedent(
              pairs_on=np.asarray(count(jnp.asarray(full["vertices"]))),
              pairs_off=np.asarray(count(jnp.asarray(off["vertices"]))),
              terms_on=np.asarray(full["terms"]["collision"]),
-             terms_off=np.asarray(off["terms"]["collision"]))
+             terms_off=np.asarray(off["terms"]["collision"]), rep_ok=rep_ok)
     """
 )
 
@@ -114,9 +123,10 @@ def test_accuracy_against_ground_truth_and_mean_pose(run):
     # 15:25); with the L-BFGS memory carried across stages, on an AVX2 AMD EPYC (2026-12-22):
     # 50.7 mm, 141.9 mm (one frame in a wrong basin; basins move with the CPU) and 3.74 px; the
     # mean pose: median 188.5 mm. Median and reprojection are asserted at 1.25x the latest
-    # measurement, the basin-bound maximum at 1.5x.
+    # measurement; the basin-bound maximum keeps its earlier bound, 1.5x 127.2 mm, which
+    # covers both measurements (141.9 is 1.12x 127.2).
     assert np.median(err) < 1.25 * 50.7, err
-    assert err.max() < 1.5 * 141.9, err
+    assert err.max() < 1.5 * 127.2, err
     assert np.median(err) < 0.5 * np.median(base), (err, base)
     assert np.median(run["px"]) < 1.25 * 3.74, run["px"]
     # every stage ends at or below its start; the winner has the lowest final loss
@@ -134,6 +144,14 @@ def test_batch_size_padding_and_cobatched_persons_do_not_change_a_result(run):
     np.testing.assert_array_equal(run["b1_joints"], run["full_joints"][-1:])
     np.testing.assert_array_equal(run["b3_hyp"], run["full_hyp"][:n3])
     np.testing.assert_array_equal(run["b1_hyp"], run["full_hyp"][-1:])
+
+
+def test_shared_inputs_are_replicated_once_with_their_values(run):
+    """``fit()`` copies the model, prior, schedule and hypotheses to every device once
+    (``jsmplx._export.replicate``) instead of at every chunk's call: each array of the problem
+    is then fully replicated over both devices with its values unchanged; on one device the
+    tree is returned as it is."""
+    assert run["rep_ok"].all(), run["rep_ok"]
 
 
 def test_sharded_fit_is_close_to_one_device_fit(run):
