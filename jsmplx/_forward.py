@@ -291,6 +291,22 @@ def _skin_rows(
                       for a in range(3)])  # fmt: skip
 
 
+def _skin_blocks(
+    weights: Float[Array, "V J"], transforms: Float[Array, "J 3 4"], rows: Float[Array, "3 V"]
+) -> Float[Array, "3 V"]:
+    """Step 5 as :func:`_skin_rows`, with the 12 blended rows viewed as a ``(3, 4, V)`` block:
+    the same products in the same order, so the values are bit for bit those of
+    :func:`_skin_rows` (tested). Only the reverse pass differs. Here the cotangent of the blended
+    transforms is one elementwise product over the block. In :func:`_skin_rows` it is a chain of
+    twelve padded row slices summed one after the other. On the 2-core CPU this form's
+    forward + gradient of the whole forward pass is about 8 % faster at B = 64
+    (benchmarks/RESULTS.md, "Full-mesh skinning as a (3, 4, V) block"). :func:`forward` uses it.
+    The fit's vertex-subset path (:func:`skin`) keeps :func:`_skin_rows`, so the fits'
+    gradients, and with them every recorded fit, are unchanged."""
+    t = (transforms.reshape(transforms.shape[0], 12).T @ weights.T).reshape(3, 4, -1)
+    return t[:, 0] * rows[0] + t[:, 1] * rows[1] + t[:, 2] * rows[2] + t[:, 3]
+
+
 def skin(
     weights: Float[Array, "V J"], transforms: Float[Array, "J 3 4"], points: Float[Array, "V 3"]
 ) -> Float[Array, "V 3"]:
@@ -341,14 +357,15 @@ def forward(model: SMPLXModel, params: SMPLXParams) -> SMPLXOutput:
     rots = rodrigues(pose.reshape(-1, 3))
     eye = jnp.eye(3, dtype=rots.dtype)
     pose_feature = (rots[1:] - eye).reshape(-1)
-    # steps 2 and 4 on coordinate-major rows [x; y; z] of the vertices (see _skin_rows)
+    # steps 2 and 4 on coordinate-major rows [x; y; z] of the vertices (see _skin_rows
+    # and _skin_blocks)
     offsets = _blend(jnp.concatenate([c, pose_feature]), model.blend_cm)
     v_posed = model.v_template_cm + offsets.reshape(3, -1)
     joints, transforms = rigid_transforms(rots, _rest_joints(model, c), model.parents)
     t = _field(params.transl, 3, v_posed.dtype, "transl")
     # the translation is added in the skinning loop; landmarks are then taken from the
     # translated vertices and corrected by t·(1 − Σ bary), equal to adding t afterwards
-    vertices = (_skin_rows(model.lbs_weights, transforms, v_posed) + t[:, None]).T
+    vertices = (_skin_blocks(model.lbs_weights, transforms, v_posed) + t[:, None]).T
 
     out = [joints + t, vertices[model.vertex_joint_ids]]
     if model.kind == "smplx":

@@ -166,6 +166,36 @@ def test_batched_gradient_equals_per_body_gradient(model64, cases):
             np.testing.assert_allclose(a[i], b, rtol=1e-12, atol=1e-12)
 
 
+def test_full_mesh_skinning_form_equals_the_subset_form():
+    """``forward`` skins through ``_skin_blocks``, the fit's vertex subset through ``_skin_rows``
+    (step 5 either way). Under ``jit`` and ``vmap`` in float32 the values must be bit for bit
+    equal (so fits, which detect collisions on ``forward``'s mesh, do not move). The three
+    cotangents and a forward-mode tangent must agree to round-off (float64)."""
+    from jsmplx._forward import _skin_blocks, _skin_rows
+
+    rng = np.random.default_rng(3)
+    w = rng.dirichlet(np.ones(55), size=500)
+    a = rng.normal(size=(4, 55, 3, 4))
+    r = rng.normal(size=(4, 3, 500))
+    f32 = [jnp.asarray(x, jnp.float32) for x in (w, a, r)]
+    rows, blocks = (jax.jit(jax.vmap(f, in_axes=(None, 0, 0))) for f in (_skin_rows, _skin_blocks))
+    np.testing.assert_array_equal(np.asarray(rows(*f32)), np.asarray(blocks(*f32)))
+    w64, a64, r64 = (jnp.asarray(x, jnp.float64) for x in (w, a, r))
+    ct = jnp.asarray(rng.normal(size=(4, 3, 500)))
+    for f in (_skin_rows, _skin_blocks):
+        assert f(w64, a64[0], r64[0]).dtype == jnp.float64
+    def cotangents(f):
+        loss = lambda *x: jnp.sum(jax.vmap(f, (None, 0, 0))(*x) * ct)  # noqa: E731
+        return jax.grad(loss, argnums=(0, 1, 2))(w64, a64, r64)
+
+    grads = [cotangents(f) for f in (_skin_rows, _skin_blocks)]
+    for g_rows, g_blocks in zip(*grads, strict=True):
+        np.testing.assert_allclose(g_blocks, g_rows, rtol=1e-12, atol=1e-12)
+    tan = [jax.jvp(f, (w64, a64[1], r64[1]), (w64 * 0.5, a64[2], r64[2]))[1]
+           for f in (_skin_rows, _skin_blocks)]  # fmt: skip
+    np.testing.assert_allclose(tan[1], tan[0], rtol=1e-12, atol=1e-12)
+
+
 def test_stored_layouts_are_the_file_arrays(golden, meta):
     """``posedirs`` (a view of the coordinate-major ``blend_cm``), ``shapedirs_cm`` and the
     precomputed rest-joint regression equal the file's arrays in the file's order."""
