@@ -184,6 +184,7 @@ def test_full_mesh_skinning_form_equals_the_subset_form():
     ct = jnp.asarray(rng.normal(size=(4, 3, 500)))
     for f in (_skin_rows, _skin_blocks):
         assert f(w64, a64[0], r64[0]).dtype == jnp.float64
+
     def cotangents(f):
         loss = lambda *x: jnp.sum(jax.vmap(f, (None, 0, 0))(*x) * ct)  # noqa: E731
         return jax.grad(loss, argnums=(0, 1, 2))(w64, a64, r64)
