@@ -19,6 +19,8 @@ after a warm-up call (so without compilation), with the load average of the mach
                                     [--default-rtols 5e-3] [--vposer CKPT]
                                     [--time-batch 64] [--no-write]
     python -m benchmarks.hypotheses --everyday
+    python -m benchmarks.hypotheses --time-only --devices 2 \
+                                    --baseline-option pipeline_stages=false --rounds 3
 """
 
 from __future__ import annotations
@@ -216,11 +218,32 @@ def time_per_person(model: Any, prior: Any, es: Any, b: int, opts: Any) -> float
     return (time.perf_counter() - t0) / b
 
 
-def _time_only(tb: int, d: Any, record: bool, devices: str) -> None:
+def _option_value(text: str) -> tuple[str, Any]:
+    """``NAME=VALUE`` of a :class:`jsmplx.FitOptions` field (VALUE: true/false, an int, a float
+    or none)."""
+    name, _, raw = text.partition("=")
+    if name not in {f.name for f in dataclasses.fields(jsmplx.FitOptions)}:
+        raise SystemExit(f"--baseline-option: {name!r} is not a FitOptions field")
+    low = raw.strip().lower()
+    if low in ("true", "false"):
+        return name, low == "true"
+    if low == "none":
+        return name, None
+    try:
+        return name, int(raw)
+    except ValueError:
+        return name, float(raw)
+
+
+def _time_only(tb: int, d: Any, record: bool, devices: str, baseline: str | None = None,
+               rounds: int = 1) -> None:  # fmt: skip
     """Seconds per person of the default ``fit`` with and without collision (the
     ``time_per_person`` of the full run), with the load average. ``devices``: comma-separated
     XLA:CPU host-device counts, each timed in its own process in this run (``jsmplx fit``
-    splits the CPU into :func:`jsmplx.cpu_device_count` devices; 1 is the baseline)."""
+    splits the CPU into :func:`jsmplx.cpu_device_count` devices; 1 is the baseline).
+    ``baseline``: ``NAME=VALUE`` of a ``FitOptions`` field; the defaults with collision are
+    then also timed with that one change, alternating with the defaults for ``rounds``
+    rounds in the same process (best of each)."""
     import json
     import subprocess
     import sys
@@ -231,14 +254,28 @@ def _time_only(tb: int, d: Any, record: bool, devices: str) -> None:
         env = dict(os.environ)
         env.pop("XLA_FLAGS", None)
         cmd = [sys.executable, "-m", "benchmarks.hypotheses", "--time-child", str(n),
-               "--time-batch", str(tb)]  # fmt: skip
+               "--time-batch", str(tb), "--rounds", str(rounds)]  # fmt: skip
+        if baseline:
+            cmd += ["--baseline-option", baseline]
         out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
         rows.append(json.loads(out.strip().splitlines()[-1]))
         print(rows[-1], flush=True)
     load1 = os.getloadavg()
-    table = ["| XLA:CPU host devices | s / person, collision | s / person, no collision |",
-             "|---:|---:|---:|"]  # fmt: skip
-    table += [f"| {r['devices']} | {r['on']:.3f} | {r['off']:.3f} |" for r in rows]
+    if baseline:
+        table = ["| XLA:CPU host devices | s / person, collision (defaults) | s / person, "
+                 f"collision, `{baseline}` (baseline) | defaults / baseline | s / person, "
+                 "no collision |", "|---:|---:|---:|---:|---:|"]  # fmt: skip
+        table += [f"| {r['devices']} | {r['on']:.3f} | {r['base']:.3f} | "
+                  f"{r['on'] / r['base']:.2f} | {r['off']:.3f} |" for r in rows]  # fmt: skip
+        runs = ", ".join(f"{k}: " + " / ".join(f"{x:.3f}" for x in v)
+                         for k, v in rows[-1]["rounds"].items())  # fmt: skip
+        extra = (f" Defaults and baseline alternated for {rounds} round(s) in one process per "
+                 f"device count, best of each shown (last process, every round: {runs}).")
+    else:
+        table = ["| XLA:CPU host devices | s / person, collision | s / person, no collision |",
+                 "|---:|---:|---:|"]  # fmt: skip
+        table += [f"| {r['devices']} | {r['on']:.3f} | {r['off']:.3f} |" for r in rows]
+        extra = ""
     text = (f"Time per person of a compiled `jsmplx.fit` with the default options ({d.hypotheses}"
             f" hypotheses, best {d.keep} kept after stage {d.prune_after}, {d.chunk} person(s) "
             f"per compiled call and device) at B = {tb}, exact 2D of the evaluation set tiled, "
@@ -247,14 +284,14 @@ def _time_only(tb: int, d: Any, record: bool, devices: str) -> None:
             f"{jsmplx.cpu_device_count()} here). With one person per call and device the batch "
             "size only sets the number of calls. Load average (1/5/15 min) before "
             f"{load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f}, after {load1[0]:.1f} / "
-            f"{load1[1]:.1f} / {load1[2]:.1f}.\n\n" + "\n".join(table))  # fmt: skip
+            f"{load1[1]:.1f} / {load1[2]:.1f}.{extra}\n\n" + "\n".join(table))  # fmt: skip
     print(text)
     if record:
         append_results("Hypotheses: time per person (time only)", text,
                        command_line("hypotheses"))
 
 
-def _time_child(n: int, tb: int, d: Any) -> None:
+def _time_child(n: int, tb: int, d: Any, baseline: str | None = None, rounds: int = 1) -> None:
     import json
 
     import jax
@@ -262,9 +299,20 @@ def _time_child(n: int, tb: int, d: Any) -> None:
     jax.config.update("jax_num_cpu_devices", n)
     model, prior, es = procedural_model(), demo_prior(), eval_set(8)
     assert jax.local_device_count() == n
-    t_on = time_per_person(model, prior, es, tb, d)
+    if baseline is None:
+        t_on = time_per_person(model, prior, es, tb, d)
+        t_off = time_per_person(model, prior, es, tb, jsmplx.FitOptions(use_collision=False))
+        print(json.dumps({"devices": n, "on": t_on, "off": t_off}))
+        return
+    name, value = _option_value(baseline)
+    base = dataclasses.replace(d, **{name: value})
+    times: dict[str, list[float]] = {"defaults": [], "baseline": []}
+    for _ in range(rounds):
+        times["defaults"].append(time_per_person(model, prior, es, tb, d))
+        times["baseline"].append(time_per_person(model, prior, es, tb, base))
     t_off = time_per_person(model, prior, es, tb, jsmplx.FitOptions(use_collision=False))
-    print(json.dumps({"devices": n, "on": t_on, "off": t_off}))
+    print(json.dumps({"devices": n, "on": min(times["defaults"]), "base": min(times["baseline"]),
+                      "off": t_off, "rounds": times}))  # fmt: skip
 
 
 def rows_experiment(model: Any, prior: Any, sets: dict[str, tuple], k: int, opts: Any) -> str:
@@ -408,6 +456,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--devices", default=None,
                     help="--time-only: host-device counts to time, comma-separated (default: "
                     "1 and jsmplx.cpu_device_count())")
+    ap.add_argument("--baseline-option", default=None, metavar="NAME=VALUE",
+                    help="--time-only: also time the defaults with this one FitOptions change "
+                    "(e.g. pipeline_stages=false), alternating in the same process")  # fmt: skip
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="--time-only with --baseline-option: alternated rounds (best of each)")
     ap.add_argument("--time-child", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--everyday", action="store_true",
                     help="instead: issue 12's eight everyday poses (1000 px, f = 5000), exact "
@@ -422,11 +475,11 @@ def main(argv: list[str] | None = None) -> None:
         everyday(argv, not args.no_write)
         return
     if args.time_child is not None:
-        _time_child(args.time_child, tb, d)
+        _time_child(args.time_child, tb, d, args.baseline_option, args.rounds)
         return
     if args.time_only:
         devices = args.devices or ",".join(sorted({"1", str(jsmplx.cpu_device_count())}))
-        _time_only(tb, d, not args.no_write, devices)
+        _time_only(tb, d, not args.no_write, devices, args.baseline_option, args.rounds)
         return
     if args.quick:
         n, ks, rtols, tb = 4, [1, d.hypotheses], [], 8

@@ -94,6 +94,7 @@ from ._solver import SolveStats as SolveStats
 from ._solver import StrongWolfe as StrongWolfe
 from ._solver import StrongWolfeLBFGS as StrongWolfeLBFGS
 from ._solver import minimize as minimize
+from ._solver import minimize_stages as minimize_stages
 from ._subset import forward_joints as forward_joints
 from ._subset import joints_model as joints_model
 from ._sweep import DEFAULT_FACTORS as DEFAULT_FACTORS
@@ -204,6 +205,7 @@ __all__ = [
     "LBFGSMemory",
     "SolveStats",
     "minimize",
+    "minimize_stages",
     "forward_joints",
     "joints_model",
     "DEFAULT_FACTORS",

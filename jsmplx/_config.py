@@ -113,6 +113,9 @@ class FitConfig:
     precondition_from: int = 0
     # each stage starts L-BFGS from the curvature pairs of the one before (FitOptions.carry_memory)
     carry_memory: bool = True
+    # a row starts its next stage without collision as soon as it has met its tolerance,
+    # instead of waiting for the other hypotheses (FitOptions.pipeline_stages)
+    pipeline_stages: bool = True
     # Multi-hypothesis search (starting points per person, kept after the first stage).
     hypotheses: int = 8
     hypotheses_keep: int = 2

@@ -86,6 +86,7 @@ class SMPLifyXEngine:
             keep=min(cfg.hypotheses_keep, cfg.hypotheses),
             precondition=cfg.precondition_from - 1 if cfg.precondition_from > 0 else None,
             carry_memory=bool(cfg.carry_memory),
+            pipeline_stages=bool(cfg.pipeline_stages),
         )
         collision = None
         if cfg.interpenetration:

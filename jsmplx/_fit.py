@@ -50,7 +50,7 @@ from ._objective import (
     without_face,
 )
 from ._rotations import matrix_to_axis_angle, rodrigues
-from ._solver import DEFAULT_METHOD, LBFGSMemory, SolveStats, _ravel, minimize
+from ._solver import DEFAULT_METHOD, LBFGSMemory, SolveStats, _ravel, minimize, minimize_stages
 
 __all__ = [
     "FitOptions",
@@ -113,6 +113,14 @@ class FitOptions:
       annealing stage starts from the identity (the camera stage has other variables).
       With ``method="strong_wolfe_lbfgs"`` (the default) only; other methods ignore it.
       Measured in ``benchmarks/RESULTS.md`` ("L-BFGS memory across stages").
+    - ``pipeline_stages``: consecutive annealing stages without collision or scaling run in
+      one loop of evaluations per row (:func:`jsmplx.minimize_stages`): a row that
+      has met a stage's tolerance starts its next stage at once instead of waiting for the
+      slowest row of its ``vmap`` (the hypotheses of a person). A row's arithmetic is that of
+      one solve per stage, the same values up to the round-off of another compiled program;
+      only the lockstep changes. ``False``: one ``lax.scan`` step per stage, each solve
+      waiting for all rows. With ``method="strong_wolfe_lbfgs"`` only. Measured in
+      ``benchmarks/RESULTS.md`` ("Stages pipelined per row").
     """
 
     max_iters: int = 200
@@ -133,6 +141,7 @@ class FitOptions:
     chunk: int = 1
     precondition: int | None = None
     carry_memory: bool = True
+    pipeline_stages: bool = True
 
     def __post_init__(self) -> None:
         if self.precondition is not None and self.precondition < 0:
@@ -562,6 +571,16 @@ def _stage_range(
         return (y, keep(mem, st)), (st.initial_value, st.value, st.num_steps, st.aux,
                                     jnp.zeros((), bool), capped)  # fmt: skip
 
+    def pipeline(v, mem, ws, problem):
+        # stages a … b−1 without collision or scaling in one loop per row (minimize_stages)
+        fn = lambda y, args, w: objective(y, data, w, problem)  # noqa: E731
+        y, st, mem = minimize_stages(fn, v, None, ws, max_steps=opts.max_iters,
+                                     history=opts.history, rtol=opts.rtol, window=opts.window,
+                                     memory=mem)  # fmt: skip
+        capped = _capped(st, opts.max_iters)
+        return (y, mem), (st.initial_value, st.value, st.num_steps, st.aux,
+                          jnp.zeros(st.value.shape, bool), capped)  # fmt: skip
+
     def colliding(vm, w, scaled):
         v, mem = vm
         fn = lambda y, pm: objective(y, data, w, problem, True, pm)  # noqa: E731
@@ -614,8 +633,13 @@ def _stage_range(
     nf = without_face(problem)
     pre = hi if opts.precondition is None else min(max(opts.precondition, lo), hi)
     cuts = sorted({lo, free, split, pre, hi})
+    pipelined = opts.pipeline_stages and opts.method == "strong_wolfe_lbfgs"
     for a, b in zip(cuts[:-1], cuts[1:], strict=True):
         scaled = a >= pre
+        if b <= split and pipelined and not scaled:
+            (v, memory), o = pipeline(v, memory, sub(a, b), nf if b <= free else problem)
+            outs.append(o)
+            continue
         if b <= free:
             step = lambda v, w, s=scaled: plain(v, w, nf, s)  # noqa: E731
         elif b <= split:

@@ -12,7 +12,9 @@ and its quasi-Newton step hands a search just the loss at a trial point. This mo
   curvature condition can be tested;
 - :class:`IterationBudget`, a wrapper that stops any optimistix quasi-Newton solver after a fixed
   number of accepted steps (L-BFGS iterations);
-- :func:`minimize`, the driver the fitting code calls once per stage.
+- :func:`minimize`, the driver the fitting code calls once per stage;
+- :func:`minimize_stages`, consecutive stages in one loop, each row moving on to its next
+  stage as soon as it stops (no waiting for the other rows of a ``vmap``).
 
 Budget and convergence. ``max_steps`` counts *accepted* quasi-Newton steps (L-BFGS iterations,
 the ``max_iter`` of ``torch.optim.LBFGS`` that the reference uses); ``max_evals`` caps the number
@@ -48,6 +50,7 @@ __all__ = [
     "DEFAULT_METHOD",
     "RESOLUTION_ULPS",
     "minimize",
+    "minimize_stages",
 ]
 
 Method: TypeAlias = Literal["strong_wolfe_lbfgs", "optx_lbfgs", "jaxopt_lbfgs_zoom", "optx_bfgs"]
@@ -886,13 +889,10 @@ def minimize(
         unset = (sol.state.num_accepted_steps == 0) & (sol.result == optx.RESULTS.nonfinite)
         value = jnp.where(unset, jnp.nan, value)
         initial = jnp.where(unset, jnp.nan, initial)
-        hus = sol.state.hessian_update_state
-        ms, mt = hus.y_diff_history, hus.grad_diff_history
+        memory_out: LBFGSMemory | None = _pairs_of(sol.state)
         if scale is not None:
-            ms, mt = ms * s, mt / s
-        memory_out: LBFGSMemory | None = LBFGSMemory(
-            count=hus.index_start.astype(jnp.int32), s=ms, t=mt
-        )
+            memory_out = LBFGSMemory(count=memory_out.count, s=memory_out.s * s,
+                                     t=memory_out.t / s)  # fmt: skip
     else:
         memory_out = None
         value, aux = fn_aux(y, args)
@@ -910,3 +910,140 @@ def minimize(
         memory=memory_out,
     )
     return y, stats
+
+
+def _pairs_of(state: _SWLBFGSState) -> LBFGSMemory:
+    """The curvature pairs of a :class:`StrongWolfeLBFGS` state, in the solver's variables."""
+    hus = state.hessian_update_state
+    return LBFGSMemory(count=hus.index_start.astype(jnp.int32), s=hus.y_diff_history,
+                       t=hus.grad_diff_history)  # fmt: skip
+
+
+def _same_static(a: Any, b: Any) -> bool:
+    """Equal static parts of two solver states (trace-time check): the same tree structure
+    and leaves, jaxprs compared by their text."""
+    la, ta = jtu.tree_flatten(a)
+    lb, tb = jtu.tree_flatten(b)
+    pairs = zip(la, lb, strict=True)
+    return ta == tb and all(x is y or eqx.tree_equal(x, y) is True or str(x) == str(y)
+                            for x, y in pairs)  # fmt: skip
+
+
+def minimize_stages(
+    fn: Callable[[PyTree[Array], PyTree, PyTree], tuple[Scalar, Any]],
+    y0: PyTree[Array],
+    args: PyTree,
+    weights: PyTree[Array],
+    *,
+    max_steps: int = 30,
+    max_evals: int | None = None,
+    history: int = 10,
+    rtol: float = 1e-9,
+    atol: float = 1e-9,
+    window: int = 1,
+    memory: LBFGSMemory | None = None,
+) -> tuple[PyTree[Array], SolveStats, LBFGSMemory | None]:
+    """Consecutive stages ``fn(y, args, weights[k])``, ``k = 0 … S−1``, each minimised as
+    :func:`minimize` with ``method="strong_wolfe_lbfgs"`` would (N&W Alg. 7.5 with the
+    strong-Wolfe search of Alg. 3.5/3.6; the same budget, stopping test and dtypes), stage
+    ``k + 1`` starting from stage ``k``'s last accepted ``y`` and, when ``memory`` is given,
+    from its curvature pairs (``memory`` itself for stage 0; ``None``: every stage starts from
+    the identity).
+
+    The stages run in one ``lax.while_loop`` of single evaluations. Under ``jax.vmap`` a row
+    that has met its stage's tolerance begins its next stage at the next evaluation, instead of
+    waiting for the slowest row as one :func:`minimize` per stage does: the loop runs
+    ``max`` over rows of the evaluations summed over stages, not the sum over stages of the
+    per-stage maximum. A row's own arithmetic is that of :func:`minimize` called stage after
+    stage (the same values up to the round-off of another compiled program; between stages
+    ``y`` passes through its leaves' dtypes as it does there).
+
+    ``weights``: a pytree whose leaves have a leading stage axis ``S`` (traced, indexed per
+    evaluation). Returns the last ``y``, the stages' :class:`SolveStats` with a leading ``S``
+    axis (their ``memory`` None), and the last stage's :class:`LBFGSMemory` (None when
+    ``memory`` is None). Static: ``fn``, the budgets, ``history``, ``rtol``, ``atol``,
+    ``window``; ``jit``/``vmap``-safe.
+    """
+    if max_evals is None:
+        max_evals = 3 * max_steps + 20
+    n_stages = jtu.tree_leaves(weights)[0].shape[0]
+    at = lambda k: jtu.tree_map(lambda a: a[k], weights)  # noqa: E731
+    y0_tree = jtu.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x, float)), y0)
+    flat0, unravel = _ravel(y0_tree)
+    reravel = lambda x: _ravel(unravel(x))[0]  # noqa: E731  (through the leaves' dtypes)
+    fn_flat = lambda x, a, w: fn(unravel(x), a, w)  # noqa: E731
+    solver = IterationBudget(
+        StrongWolfeLBFGS(rtol=rtol, atol=atol, history_length=history, window=window), max_steps
+    )
+    tags: frozenset[object] = frozenset()
+    f_struct, aux_struct = jax.eval_shape(lambda x: fn_flat(x, args, at(0)), flat0)
+    carry_pairs = memory is not None
+    if carry_pairs:
+        if memory.s.shape != (history, flat0.shape[0]):
+            raise ValueError(f"memory holds pairs of shape {memory.s.shape}, the solve needs "
+                             f"{(history, flat0.shape[0])} (history, variables)")  # fmt: skip
+        # distinct arrays for s and t (an empty memory may pass one zero array as both): the
+        # inverse-Hessian operator closes over them, and one array in two places would give
+        # the initial state another static structure than the loop's updates give it
+        ms, mt = jax.lax.optimization_barrier(
+            (memory.s.astype(flat0.dtype), memory.t.astype(flat0.dtype))
+        )
+        memory = LBFGSMemory(count=memory.count, s=ms, t=mt)
+
+    def init(k: Array, y: Array, mem: LBFGSMemory | None) -> Any:
+        fk = lambda x, a: fn_flat(x, a, at(k))  # noqa: E731
+        opts = None if mem is None else {"memory": mem}
+        return solver.init(fk, y, args, opts, f_struct, aux_struct, tags)
+
+    def stats(state: Any, aux: Any, done: Array, result: Any, evals: Array) -> SolveStats:
+        # as minimize() reads a finished optx.minimise: its state, last aux and verdicts
+        result = optx.RESULTS.where(
+            (result == optx.RESULTS.successful) & ~done,
+            optx.RESULTS.nonlinear_max_steps_reached, result,
+        )  # fmt: skip
+        unset = (state.num_accepted_steps == 0) & (result == optx.RESULTS.nonfinite)
+        value = jnp.where(unset, jnp.nan, state.f_info.f)
+        initial = jnp.where(unset, jnp.nan, state.f_start)
+        result = optx.RESULTS.where(jnp.isfinite(value), result, optx.RESULTS.nonfinite)
+        return SolveStats(value=value, initial_value=initial, aux=aux,
+                          num_steps=jnp.maximum(state.num_accepted_steps - 1, 0),
+                          num_evals=jnp.asarray(evals), converged=jnp.asarray(state.terminate),
+                          result=result)  # fmt: skip
+
+    k0 = jnp.zeros((), jnp.int32)
+    state0 = init(k0, flat0, memory)
+    dyn0, static = eqx.partition(state0, eqx.is_array)
+    aux0 = jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct)
+    zero = jnp.zeros((), jnp.int32)
+    shapes = eqx.filter_eval_shape(stats, state0, aux0, jnp.array(False), optx.RESULTS.successful,
+                                   zero)  # fmt: skip
+    out0 = jtu.tree_map(lambda s: jnp.zeros((n_stages, *s.shape), s.dtype), shapes)
+
+    def body(c: tuple) -> tuple:
+        k, y, dyn, evals, _, out = c
+        state = eqx.combine(static, dyn)
+        fk = lambda x, a: fn_flat(x, a, at(k))  # noqa: E731
+        y1, state1, aux = solver.step(fk, y, args, None, state, tags)
+        done, result = solver.terminate(fk, y, args, None, state1, tags)
+        result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
+        evals = evals + 1
+        stop = done | (result != optx.RESULTS.successful) | (evals >= max_evals)
+        st = stats(state1, aux, done, result, evals)
+        out = jtu.tree_map(lambda o, s: jnp.where(stop, o.at[k].set(s), o), out, st)
+        nxt = stop & (k + 1 < n_stages)
+        y1 = jnp.where(nxt, reravel(y1), y1)
+        k1 = jnp.where(nxt, k + 1, k)
+        fresh = init(k1, y1, _pairs_of(state1) if carry_pairs else None)
+        dyn1, static1 = eqx.partition(state1, eqx.is_array)
+        fresh_dyn, fresh_static = eqx.partition(fresh, eqx.is_array)
+        # the fresh state must have the stepped state's static part (its operator's traced
+        # function): the carry keeps ``static``. Jaxprs compare by identity, so by text here.
+        assert _same_static(static, static1) and _same_static(static, fresh_static)
+        dyn1 = jtu.tree_map(lambda a, b: jnp.where(nxt, a, b), fresh_dyn, dyn1)
+        evals = jnp.where(nxt, 0, evals)
+        return k1, y1, dyn1, evals, stop & ~nxt, out
+
+    c0 = (k0, flat0, dyn0, zero, jnp.array(False), out0)
+    k, y, dyn, _, _, out = jax.lax.while_loop(lambda c: ~c[4], body, c0)
+    final = eqx.combine(static, dyn)
+    return unravel(y), out, _pairs_of(final) if carry_pairs else None

@@ -6,6 +6,7 @@ import pytest
 
 import jsmplx
 from benchmarks.convergence import _parse_config
+from benchmarks.hypotheses import _option_value
 
 
 def test_convergence_config_fields():
@@ -22,6 +23,18 @@ def test_convergence_config_fields():
                 "60:c0:30", "60:30:c2", "60:30:c"):
         with pytest.raises(ValueError):
             _parse_config(bad)
+
+
+def test_hypotheses_baseline_option():
+    """``--baseline-option NAME=VALUE``: a FitOptions field and its value (bool, int, float,
+    none); an unknown field stops the benchmark with its name."""
+    assert _option_value("pipeline_stages=false") == ("pipeline_stages", False)
+    assert _option_value("carry_memory=True") == ("carry_memory", True)
+    assert _option_value("max_iters=100") == ("max_iters", 100)
+    assert _option_value("rtol=5e-3") == ("rtol", 0.005)
+    assert _option_value("precondition=none") == ("precondition", None)
+    with pytest.raises(SystemExit, match="'pipeline' is not a FitOptions field"):
+        _option_value("pipeline=false")
 
 
 def test_page_faults_counts_fresh_pages():

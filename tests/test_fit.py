@@ -456,6 +456,34 @@ def test_carried_memory_changes_only_the_stages_after_the_first(batched_result):
     assert np.all(np.asarray(ref.stage_losses) <= np.asarray(ref.stage_start) * (1 + 1e-6))
 
 
+def test_pipelined_stages_equal_one_solve_per_stage(model):
+    """``FitOptions(pipeline_stages=True)`` (the default) against ``False`` on rows that meet
+    their stages' tolerance at different iterations: each row's stages run the same
+    iterations (counts equal) to the same losses, terms and joints (float64, up to
+    round-off): only the lockstep of the ``vmap`` changes."""
+    problem = make_problem(model, BodyPrior(kind="l2"))
+    targets = _targets(model, 4, seed=3, noise=2.0)
+    data, _ = prepare_frames(targets, np.tile([1000.0, 800.0], (4, 1)), dtype=np.float64)
+    orient = jnp.asarray(np.tile(initial_orientations(False), (4, 1)), jnp.float64)
+    opts = dataclasses.replace(OPTS, max_iters=40, rtol=1e-2)
+    assert opts.pipeline_stages and FitOptions().pipeline_stages
+    res = fit_rows(problem, default_schedule(), data, orient, opts)
+    ref = fit_rows(problem, default_schedule(), data, orient,
+                   dataclasses.replace(opts, pipeline_stages=False))  # fmt: skip
+    steps = np.asarray(ref.stage_steps)
+    np.testing.assert_array_equal(np.asarray(res.stage_steps), steps)
+    np.testing.assert_array_equal(np.asarray(res.stage_capped), np.asarray(ref.stage_capped))
+    np.testing.assert_allclose(np.asarray(res.stage_losses), np.asarray(ref.stage_losses),
+                               rtol=1e-9)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(res.joints), np.asarray(ref.joints), atol=1e-9)
+    for k, v in res.terms.items():
+        np.testing.assert_allclose(np.asarray(v), np.asarray(ref.terms[k]), rtol=1e-9,
+                                   atol=1e-12, err_msg=k)  # fmt: skip
+    # the rows meet a stage's tolerance at different iterations (where the lockstep differs)
+    assert not np.asarray(ref.stage_capped)[:, 1:].all()
+    assert np.ptp(steps[:, 1:], axis=0).max() > 10
+
+
 def test_preconditioned_stages_from_the_pruning_stage(batched_result):
     """``FitOptions(precondition=3)``: stages 1–3 are the unscaled ones (the same losses up to
     round-off), stages 4–5 run in scaled variables (other iterates), no stage increases its

@@ -557,19 +557,20 @@ def test_config_precondition_from_reaches_the_fit_options() -> None:
         config_from_dict({"precondition_from": 6}, "x.yaml")
 
 
-def test_config_carry_memory_reaches_the_fit_options() -> None:
-    """``carry_memory`` (on by default) becomes ``FitOptions.carry_memory``; a value that is not
-    true/false is refused with the file's name."""
+@pytest.mark.parametrize("key", ["carry_memory", "pipeline_stages"])
+def test_config_solver_switches_reach_the_fit_options(key: str) -> None:
+    """``carry_memory`` and ``pipeline_stages`` (on by default) become the ``FitOptions`` fields
+    of the same name; a value that is not true/false is refused with the file's name."""
     from jsmplx._engine import make_engine
     from jsmplx._pipeline import EngineOptions
 
     for value, expect in (("false", False), (True, True)):
-        cfg, _ = config_from_dict({"carry_memory": value, "interpenetration": False})
+        cfg, _ = config_from_dict({key: value, "interpenetration": False})
         opts = make_engine(EngineOptions(cfg, "neutral", None, None, 118, 1)).fit_options
-        assert opts.carry_memory is expect
-    assert FitConfig().carry_memory and jsmplx.FitOptions().carry_memory
-    with pytest.raises(ConfigError, match="x.yaml: carry_memory must be true/false"):
-        config_from_dict({"carry_memory": "sometimes"}, "x.yaml")
+        assert getattr(opts, key) is expect
+    assert getattr(FitConfig(), key) and getattr(jsmplx.FitOptions(), key)
+    with pytest.raises(ConfigError, match=f"x.yaml: {key} must be true/false"):
+        config_from_dict({key: "sometimes"}, "x.yaml")
 
 
 def test_command_line_engine_fits_the_problem_of_jsmplx_fit() -> None:

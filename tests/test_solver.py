@@ -18,6 +18,7 @@ from jsmplx._solver import (
     StrongWolfe,
     StrongWolfeLBFGS,
     minimize,
+    minimize_stages,
 )
 
 C1, C2 = 1e-4, 0.9
@@ -530,3 +531,63 @@ def test_memory_under_vmap_and_bad_memory() -> None:
         minimize(rosenbrock, y0[0], memory=mems[0], history=5)
     with pytest.raises(ValueError, match="needs method 'strong_wolfe_lbfgs'"):
         minimize(rosenbrock, y0[0], memory=mems[0], method="optx_lbfgs")
+
+
+def _staged(y: dict, a: jax.Array, w: jax.Array) -> tuple[jax.Array, dict]:
+    """A smooth stage objective whose minimiser moves with the stage's weights ``w``."""
+    x = y["x"]
+    f = w[0] * jnp.sum((x[1:] - x[:-1] ** 2) ** 2) + jnp.sum((1 - x) ** 2) + w[1] * jnp.sum(
+        (x - a) ** 2
+    )
+    return f, {"twice": 2 * f}
+
+
+@pytest.mark.parametrize("carry", [False, True])
+def test_stages_in_one_loop_equal_one_solve_per_stage(carry: bool) -> None:
+    """``minimize_stages`` under ``vmap`` against :func:`minimize` once per stage (stage ``k + 1``
+    from stage ``k``'s ``y`` and, with ``carry``, its curvature pairs): every row's stages take
+    the same accepted steps to the same values, auxiliaries, verdicts and final memory
+    (float64, up to round-off), though the rows stop at different iterations."""
+    weights = jnp.array([[10.0, 1.0], [50.0, 0.1], [100.0, 0.0]])
+    rows = jnp.asarray(np.random.default_rng(0).normal(size=(5, 6)))
+    kw = dict(max_steps=40, rtol=1e-6, window=5)
+    empty = LBFGSMemory(count=jnp.zeros((5,), jnp.int32), s=jnp.zeros((5, 10, 6)),
+                        t=jnp.zeros((5, 10, 6)))  # fmt: skip
+    mem0 = empty if carry else None
+
+    def per_stage(y0, a, mem):
+        y, out = {"x": y0}, []
+        for w in weights:
+            y, st = minimize(lambda q, b, w=w: _staged(q, b, w), y, a, memory=mem, **kw)
+            mem = st.memory if mem is not None else None
+            out.append(st)
+        return y, out, mem
+
+    ys, ref, mem_ref = jax.jit(jax.vmap(per_stage))(rows, 0.5 * rows, mem0)
+    one_loop = lambda y0, a, mem: minimize_stages(_staged, {"x": y0}, a, weights, memory=mem, **kw)  # noqa: E731
+    yp, got, mem_got = jax.jit(jax.vmap(one_loop))(rows, 0.5 * rows, mem0)
+    np.testing.assert_allclose(yp["x"], ys["x"], atol=1e-9)
+    for k, st in enumerate(ref):
+        np.testing.assert_array_equal(got.num_steps[:, k], st.num_steps)
+        # a line search's trial count can move by one where a test lands within round-off
+        # of its threshold (minimize itself does so between batches of 2 and 5 rows here)
+        assert np.abs(np.asarray(got.num_evals[:, k]) - np.asarray(st.num_evals)).max() <= 1
+        np.testing.assert_array_equal(got.converged[:, k], st.converged)
+        np.testing.assert_array_equal(got.result._value[:, k], st.result._value)
+        np.testing.assert_allclose(got.value[:, k], st.value, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(got.initial_value[:, k], st.initial_value, rtol=1e-9)
+        np.testing.assert_allclose(got.aux["twice"][:, k], st.aux["twice"], rtol=1e-9, atol=1e-12)
+    steps = np.stack([np.asarray(st.num_steps) for st in ref], 1)
+    assert np.ptp(steps, axis=0).max() >= 5 and np.asarray(got.converged).all()
+    if not carry:
+        assert mem_got is None and mem_ref is None
+        return
+    np.testing.assert_array_equal(mem_got.count, mem_ref.count)
+    # one row at a time (no batch round-off) the final pairs agree to round-off amplified
+    # over three stages: measured at most 7.6e-8 of the largest entry on these rows
+    for i in range(2):
+        m = jax.tree_util.tree_map(lambda x, i=i: x[i], empty)
+        _, _, a = jax.jit(one_loop)(rows[i], 0.5 * rows[i], m)
+        _, _, b = jax.jit(per_stage)(rows[i], 0.5 * rows[i], m)
+        for x, y in ((a.s, b.s), (a.t, b.t)):
+            np.testing.assert_allclose(x, y, atol=2e-7 * float(jnp.abs(y).max()))
