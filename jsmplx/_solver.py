@@ -967,6 +967,8 @@ def minimize_stages(
     if max_evals is None:
         max_evals = 3 * max_steps + 20
     n_stages = jtu.tree_leaves(weights)[0].shape[0]
+    if n_stages < 1:
+        raise ValueError("minimize_stages needs weights with at least one stage (leading axis)")
     at = lambda k: jtu.tree_map(lambda a: a[k], weights)  # noqa: E731
     y0_tree = jtu.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x, float)), y0)
     flat0, unravel = _ravel(y0_tree)

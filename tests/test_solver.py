@@ -579,6 +579,8 @@ def test_stages_in_one_loop_equal_one_solve_per_stage(carry: bool) -> None:
         np.testing.assert_allclose(got.aux["twice"][:, k], st.aux["twice"], rtol=1e-9, atol=1e-12)
     steps = np.stack([np.asarray(st.num_steps) for st in ref], 1)
     assert np.ptp(steps, axis=0).max() >= 5 and np.asarray(got.converged).all()
+    with pytest.raises(ValueError, match="at least one stage"):
+        minimize_stages(_staged, {"x": rows[0]}, rows[0], weights[:0], memory=None, **kw)
     if not carry:
         assert mem_got is None and mem_ref is None
         return
