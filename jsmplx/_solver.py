@@ -883,12 +883,8 @@ def minimize(
     if method == "strong_wolfe_lbfgs":
         # the state holds f and aux of the last accepted iterate (the returned y) and f(y0):
         # no extra evaluation, so each stage carries one copy of fn in the compiled program
-        value, aux, initial = sol.state.f_info.f, sol.aux, sol.state.f_start
-        # a non-finite first evaluation (y0 itself) ends the solve before any state update:
-        # f_info and f_start then hold init's zeros, which must not read as a loss of 0
-        unset = (sol.state.num_accepted_steps == 0) & (sol.result == optx.RESULTS.nonfinite)
-        value = jnp.where(unset, jnp.nan, value)
-        initial = jnp.where(unset, jnp.nan, initial)
+        value, initial = _final_values(sol.state, sol.result)
+        aux = sol.aux
         memory_out: LBFGSMemory | None = _pairs_of(sol.state)
         if scale is not None:
             memory_out = LBFGSMemory(count=memory_out.count, s=memory_out.s * s,
@@ -910,6 +906,15 @@ def minimize(
         memory=memory_out,
     )
     return y, stats
+
+
+def _final_values(state: _SWLBFGSState, result: Any) -> tuple[Array, Array]:
+    """``f`` at the last accepted iterate and ``f(y0)`` of a finished
+    :class:`StrongWolfeLBFGS` solve, read from its state (no extra evaluation). A non-finite
+    first evaluation (``y0`` itself) ends the solve before any state update: ``f_info`` and
+    ``f_start`` then hold init's zeros, which must not read as a loss of 0, so both are NaN."""
+    unset = (state.num_accepted_steps == 0) & (result == optx.RESULTS.nonfinite)
+    return (jnp.where(unset, jnp.nan, state.f_info.f), jnp.where(unset, jnp.nan, state.f_start))
 
 
 def _pairs_of(state: _SWLBFGSState) -> LBFGSMemory:
@@ -1003,9 +1008,7 @@ def minimize_stages(
             (result == optx.RESULTS.successful) & ~done,
             optx.RESULTS.nonlinear_max_steps_reached, result,
         )  # fmt: skip
-        unset = (state.num_accepted_steps == 0) & (result == optx.RESULTS.nonfinite)
-        value = jnp.where(unset, jnp.nan, state.f_info.f)
-        initial = jnp.where(unset, jnp.nan, state.f_start)
+        value, initial = _final_values(state, result)
         result = optx.RESULTS.where(jnp.isfinite(value), result, optx.RESULTS.nonfinite)
         return SolveStats(value=value, initial_value=initial, aux=aux,
                           num_steps=jnp.maximum(state.num_accepted_steps - 1, 0),
@@ -1046,6 +1049,6 @@ def minimize_stages(
         return k1, y1, dyn1, evals, stop & ~nxt, out
 
     c0 = (k0, flat0, dyn0, zero, jnp.array(False), out0)
-    k, y, dyn, _, _, out = jax.lax.while_loop(lambda c: ~c[4], body, c0)
+    _, y, dyn, _, _, out = jax.lax.while_loop(lambda c: ~c[4], body, c0)
     final = eqx.combine(static, dyn)
     return unravel(y), out, _pairs_of(final) if carry_pairs else None
