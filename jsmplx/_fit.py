@@ -47,6 +47,7 @@ from ._objective import (
     objective,
     pair_mesh,
     stage,
+    with_decoder_weights,
     without_face,
 )
 from ._rotations import matrix_to_axis_angle, rodrigues
@@ -121,6 +122,12 @@ class FitOptions:
       only the lockstep changes. ``False``: one ``lax.scan`` step per stage, each solve
       waiting for all rows. With ``method="strong_wolfe_lbfgs"`` only. Measured in
       ``benchmarks/RESULTS.md`` ("Stages pipelined per row").
+    - ``decoder_weights``: a VPoser prior is decoded with its weights in both layouts
+      (:func:`jsmplx._objective.with_decoder_weights`, made once per compiled fit): the same
+      objective, value and derivatives, with each product of the decoder's value and
+      gradient reading its matrix in stored order. ``False``: torch's ``(out, in)`` layout
+      only (the baseline of the measurement in ``benchmarks/RESULTS.md``, "VPoser decoder in
+      two layouts"); the results differ by round-off only.
     """
 
     max_iters: int = 200
@@ -142,6 +149,7 @@ class FitOptions:
     precondition: int | None = None
     carry_memory: bool = True
     pipeline_stages: bool = True
+    decoder_weights: bool = True
 
     def __post_init__(self) -> None:
         if self.precondition is not None and self.precondition < 0:
@@ -700,6 +708,8 @@ def _fit_one(
 ) -> FitResult:
     """One row from one starting point (orientation; body variable, default the mean pose):
     all stages, no search."""
+    if opts.decoder_weights:
+        problem = with_decoder_weights(problem)
     v, data, cam, depth = _start_row(problem, schedule, data, orient0, body0, opts)
     n = schedule.body.shape[0]
     v, _, st = _stage_range(problem, schedule, data, v, 0, n, opts, _empty_memory(v, opts))
@@ -752,6 +762,8 @@ def _fit_persons_flat(
     the remaining stages (``P·M`` rows); per person the row with the lowest final objective
     wins (ties: the earlier hypothesis). No ground truth is used. The rows are one flat
     ``vmap`` (a ``vmap`` of a ``vmap`` crashes XLA's CPU simplifier on this program)."""
+    if opts.decoder_weights:
+        problem = with_decoder_weights(problem)
     k = hyp.size
     p = data.focal_length.shape[0]
     m = max(1, min(opts.keep, k))

@@ -58,6 +58,7 @@ __all__ = [
     "model_points",
     "mesh_points",
     "without_face",
+    "with_decoder_weights",
 ]
 
 # The published 5-stage schedule (REFERENCE §6).
@@ -170,11 +171,14 @@ class FrameData(eqx.Module):
 
 class BodyPrior(eqx.Module):
     """The body-pose prior: ``kind`` is ``"vposer"`` (latent ``z``), ``"gmm"`` or ``"l2"``
-    (both on the 63-D axis-angle body pose)."""
+    (both on the 63-D axis-angle body pose). ``decoder``: the VPoser decoder's weights in
+    ``(in, out)`` layout (:func:`with_decoder_weights`, which the fit programs call once
+    before their loops), or ``None``; the objective is the same either way."""
 
     kind: str = eqx.field(static=True)
     vposer: _vposer.VPoserParams | None = None
     gmm: priors.GMMPrior | None = None
+    decoder: _vposer.DecoderWeights | None = None
 
     @property
     def dim(self) -> int:
@@ -228,6 +232,19 @@ def without_face(problem: FitProblem) -> FitProblem:
     if problem.joints_no_face is None:
         return problem
     return eqx.tree_at(lambda p: p.joints, problem, problem.joints_no_face)
+
+
+def with_decoder_weights(problem: FitProblem) -> FitProblem:
+    """``problem`` with its VPoser decoder's weights also in ``(in, out)`` layout
+    (:func:`jsmplx.vposer.decoder_weights`), which :func:`objective` then decodes with: the same
+    values and derivatives, fewer strided reads per evaluation. Traceable; call it once per
+    compiled fit, outside the solver's loops. ``problem`` itself without a VPoser prior or when
+    the weights are already there."""
+    prior = problem.prior
+    if prior.kind != "vposer" or prior.decoder is not None:
+        return problem
+    weights = _vposer.decoder_weights(prior.vposer)
+    return eqx.tree_at(lambda p: p.prior.decoder, problem, weights, is_leaf=lambda x: x is None)
 
 
 def make_problem(
@@ -285,7 +302,7 @@ def gmof(residual: Float[Array, "*shape"], rho: float) -> Float[Array, "*shape"]
 def body_pose_of(problem: FitProblem, body: Float[Array, " D"]) -> Float[Array, " 63"]:
     """The 63-D axis-angle body pose: VPoser-decoded latent, or the variable itself."""
     if problem.prior.kind == "vposer":
-        aa, _ = _vposer.decode(problem.prior.vposer, body)
+        aa, _ = _vposer.decode(problem.prior.vposer, body, problem.prior.decoder)
         return aa.reshape(63)
     return body
 

@@ -24,6 +24,7 @@ from jsmplx._objective import (
     objective,
     schedule_from_config,
     stage,
+    with_decoder_weights,
     without_face,
 )
 from jsmplx._rotations import rodrigues
@@ -195,6 +196,50 @@ def test_face_free_problem_is_the_same_objective_where_the_face_weighs_zero(mode
             np.testing.assert_allclose(gb, ga, rtol=1e-9, atol=1e-9 * np.abs(ga).max())
         else:  # the face keypoints count: the placeholders change the objective
             assert abs(float(b) - float(a)) > 1e-3 * abs(float(a))
+
+
+def test_decoder_weights_leave_the_stage_objective_unchanged(model, batch):
+    # the fit programs decode VPoser with the decoder's weights in both layouts
+    # (with_decoder_weights, once before their loops): the same value and gradient as the
+    # problem the user built; no-op without VPoser and when already there
+    prior = BodyPrior(kind="vposer", vposer=jsmplx.vposer.init(jax.random.PRNGKey(2), 2,
+                                                               hidden=48, dtype=jnp.float64))
+    problem = make_problem(model, prior)
+    fast = with_decoder_weights(problem)
+    assert problem.prior.decoder is None and fast.prior.decoder is not None
+    assert with_decoder_weights(fast) is fast
+    plain = make_problem(model, BodyPrior(kind="l2"))
+    assert with_decoder_weights(plain) is plain
+    data, _ = prepare_frames(batch, np.tile([1000.0, 800.0], (3, 1)), dtype=np.float64)
+    d = jax.tree_util.tree_map(lambda x: x[1], data)
+    rng = np.random.default_rng(4)
+    v = jsmplx.FitVariables(
+        transl=jnp.asarray([0.1, -0.2, 12.0]), global_orient=jnp.asarray(rng.normal(size=3)),
+        body=jnp.asarray(rng.normal(size=32)), betas=jnp.asarray(rng.normal(size=10)),
+        expression=jnp.asarray(rng.normal(size=10)), jaw_pose=jnp.asarray(rng.normal(size=3)),
+        leye_pose=jnp.zeros(3), reye_pose=jnp.zeros(3),
+        left_hand_pose=jnp.asarray(rng.normal(size=6)),
+        right_hand_pose=jnp.asarray(rng.normal(size=6)))  # fmt: skip
+    sched = default_schedule(jnp.float64)
+    flat = lambda g: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)])  # noqa: E731
+    f = jax.jit(jax.value_and_grad(lambda v, pr, w: objective(v, d, w, pr)[0]))
+    for i in (1, 4):  # without and with the face
+        (a, ga), (b, gb) = f(v, problem, stage(sched, i)), f(v, fast, stage(sched, i))
+        np.testing.assert_allclose(float(b), float(a), rtol=1e-12)
+        ga, gb = flat(ga), flat(gb)
+        np.testing.assert_allclose(gb, ga, rtol=1e-9, atol=1e-12 * np.abs(ga).max())
+    # the whole fit, with the option (the default) and without: the same iterations and
+    # results up to round-off (float64), which the L-BFGS path amplifies stage by stage
+    # (measured: losses 8e-13 relative apart after stage 2, 1e-7 after stage 5; joints 3.5e-5 m)
+    orient = jnp.asarray(np.tile(initial_orientations(False), (3, 1)), jnp.float64)
+    assert FitOptions().decoder_weights
+    on = fit_rows(problem, sched, data, orient, OPTS)
+    off = fit_rows(problem, sched, data, orient, dataclasses.replace(OPTS, decoder_weights=False))
+    np.testing.assert_array_equal(np.asarray(on.stage_steps), np.asarray(off.stage_steps))
+    lo, lf = np.asarray(on.stage_losses), np.asarray(off.stage_losses)
+    np.testing.assert_allclose(lo[:, :3], lf[:, :3], rtol=2e-12)
+    np.testing.assert_allclose(lo, lf, rtol=2e-7)
+    np.testing.assert_allclose(np.asarray(on.joints), np.asarray(off.joints), atol=7e-5)
 
 
 def test_gmof_and_depth_guess():

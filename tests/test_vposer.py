@@ -229,6 +229,51 @@ def test_vmap_jit_grad(random_params) -> None:
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(gp))
 
 
+@pytest.mark.parametrize("version", [1, 2])
+def test_decoder_weights_give_the_same_function(version) -> None:
+    """``decode(params, z, decoder_weights(params))`` (the fit's form, both weight layouts) is
+    the plain decoder: the same values (and the numpy oracle's), gradients with respect to
+    ``z`` and to every parameter equal to the plain decoder's and to central finite
+    differences, and forward-over-reverse second derivatives (float64, under jit and vmap)."""
+    p = vposer.init(jax.random.PRNGKey(7), version, hidden=128, dtype=jnp.float64)
+    z = jax.random.normal(jax.random.PRNGKey(8), (3, 32), jnp.float64)
+    w = vposer.decoder_weights(p)
+    assert w.fc2.shape == p.dec_fc2.weight.shape[::-1]
+    _, rot = jax.jit(jax.vmap(vposer.decode, (None, 0, None)))(p, z, w)
+    np.testing.assert_allclose(rot, _np_decode(p, np.asarray(z)), atol=1e-12)
+
+    def loss(pp, zz, dual):
+        ww = vposer.decoder_weights(pp) if dual else None
+        aa = jax.vmap(vposer.decode, (None, 0, None))(pp, zz, ww)[0]
+        return jnp.sum(jnp.sin(aa) * jnp.arange(63.0).reshape(21, 3))
+
+    leaves = lambda t: [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]  # noqa: E731
+    g_plain = jax.jit(jax.grad(loss, (0, 1)), static_argnums=2)(p, z, False)
+    g_dual = jax.jit(jax.grad(loss, (0, 1)), static_argnums=2)(p, z, True)
+    for a, b in zip(leaves(g_plain), leaves(g_dual), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12 * (np.abs(a).max() + 1.0))
+    # directional derivatives against central differences: in z, and in the decoder's
+    # weights (there Richardson-extrapolated: the loss curves strongly along such a direction)
+    rng = np.random.default_rng(0)
+    dz = jnp.asarray(rng.normal(size=z.shape))
+    eps = 1e-5
+    fd_z = (loss(p, z + eps * dz, True) - loss(p, z - eps * dz, True)) / (2 * eps)
+    # agreement is bounded by the differences' round-off, about 1e-16 · |loss| / h: 1e-10 to
+    # 3e-9 of the derivatives here
+    np.testing.assert_allclose(float(jnp.vdot(g_dual[1], dz)), float(fd_z), rtol=1e-8)
+    dec = lambda q: (q.dec_fc1.weight, q.dec_fc2.weight, q.dec_out.weight, q.dec_out.bias)  # noqa: E731
+    dp = tuple(jnp.asarray(rng.normal(size=x.shape)) for x in dec(p))
+    shift = lambda s: eqx.tree_at(dec, p, tuple(x + s * d for x, d in zip(dec(p), dp, strict=True)))  # noqa: E731
+    central = lambda h: (loss(shift(h), z, True) - loss(shift(-h), z, True)) / (2 * h)  # noqa: E731
+    fd_p = (4 * central(1e-6) - central(2e-6)) / 3
+    g_p = sum(float(jnp.vdot(a, d)) for a, d in zip(dec(g_dual[0]), dp, strict=True))
+    np.testing.assert_allclose(g_p, float(fd_p), rtol=1e-8)
+    # forward mode through the custom derivative (Hessian in z of one row)
+    h_plain = jax.hessian(lambda zz: loss(p, zz, False))(z[:1])
+    h_dual = jax.hessian(lambda zz: loss(p, zz, True))(z[:1])
+    np.testing.assert_allclose(h_dual, h_plain, rtol=1e-9, atol=1e-12 * np.abs(h_plain).max())
+
+
 def test_v1_init_has_no_extra_layer() -> None:
     p = vposer.init(jax.random.PRNGKey(0), 1)
     assert p.enc_fc3 is None and p.version == 1

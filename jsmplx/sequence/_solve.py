@@ -37,6 +37,7 @@ from .._objective import (
     body_params,
     data_term,
     prior_terms,
+    with_decoder_weights,
 )
 from .._solver import DEFAULT_METHOD, minimize
 from .._subset import forward_joints
@@ -194,6 +195,7 @@ def solve_windows(
     stage keeps it fixed. Returns the windows' variables and the loss after each stage.
     Traced: all arrays (the weights too); static: ``n_tracks``, ``opts``, the number of
     stages and the shapes."""
+    problem = with_decoder_weights(problem)
     seen = jnp.sum(jnp.any(data.confidence > 0, -1), -1).astype(sv0.betas.dtype) + 1e-3
     n_stages = schedule.body.shape[0]
 

@@ -14,9 +14,11 @@ from ._io import load as load
 from ._io import load_demo as load_demo
 from ._io import save as save
 from ._network import BatchNorm as BatchNorm
+from ._network import DecoderWeights as DecoderWeights
 from ._network import Linear as Linear
 from ._network import VPoserParams as VPoserParams
 from ._network import decode as decode
+from ._network import decoder_weights as decoder_weights
 from ._network import encode as encode
 from ._network import init as init
 from ._network import pose_to_matrot as pose_to_matrot
@@ -34,6 +36,8 @@ __all__ = [
     "BatchNorm",
     "encode",
     "decode",
+    "DecoderWeights",
+    "decoder_weights",
     "init",
     "pose_to_matrot",
     "load",

@@ -14,16 +14,34 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from .._rotations import matrix_to_axis_angle, rodrigues, sixd_to_matrix
 
-__all__ = ["Linear", "BatchNorm", "VPoserParams", "encode", "decode", "init", "leaky_slope"]
+__all__ = [
+    "Linear",
+    "BatchNorm",
+    "VPoserParams",
+    "DecoderWeights",
+    "decoder_weights",
+    "encode",
+    "decode",
+    "init",
+    "leaky_slope",
+]
 
 NUM_JOINTS = 21
 BN_EPS = 1e-5
 BN_MOMENTUM = 0.1
 DROPOUT = 0.1
+
+
+def _times_transpose(x: Array, w: Array) -> Array:
+    # x Wᵀ as one contraction of W's second axis, with no transpose in the program (whose
+    # reverse-mode transpose would be kept and copied at every evaluation)
+    dt = jnp.result_type(x, w)
+    return jax.lax.dot_general(x.astype(dt), w.astype(dt), (((x.ndim - 1,), (1,)), ((), ())))
 
 
 class Linear(eqx.Module):
@@ -33,7 +51,7 @@ class Linear(eqx.Module):
     bias: Float[Array, " out"]
 
     def __call__(self, x: Float[Array, "... in"]) -> Float[Array, "... out"]:
-        return x @ self.weight.T + self.bias
+        return _times_transpose(x, self.weight) + self.bias
 
 
 class BatchNorm(eqx.Module):
@@ -132,29 +150,91 @@ def encode(
     return params.enc_mu(h), _softplus(params.enc_logvar(h))
 
 
+class DecoderWeights(eqx.Module):
+    """The decoder's three weight matrices transposed to ``(in, out)``, beside the ``(out,
+    in)`` originals of :class:`VPoserParams` (:func:`decoder_weights`)."""
+
+    fc1: Float[Array, "latent hidden"]
+    fc2: Float[Array, "hidden hidden"]
+    out: Float[Array, "hidden 126"]
+
+
+def decoder_weights(params: VPoserParams) -> DecoderWeights:
+    """The decoder weights in ``(in, out)`` layout, for :func:`decode` (``weights=``).
+
+    With only torch's ``(out, in)`` layout, one of the two products of a layer's value and
+    gradient (``x Wᵀ`` forward, ``g W`` backward) contracts the weight's minor axis. On
+    XLA:CPU that product ran 1.3–10× slower than the other one for the few rows a fit
+    evaluates (benchmarks/RESULTS.md, "VPoser decoder in two layouts"). With both layouts
+    each product reads a matrix in the order it needs. The transposes are copied once,
+    behind an optimisation barrier, so that XLA cannot fold them back into the products:
+    call this outside the solver's loop, once per compiled fit. Traceable; differentiable
+    (the transposes are a linear function of ``params``)."""
+    ws = tuple(jnp.transpose(w.weight) for w in (params.dec_fc1, params.dec_fc2, params.dec_out))
+    return DecoderWeights(*jax.lax.optimization_barrier(ws))
+
+
+@jax.custom_jvp
+def _affine(x: Array, weight: Array, weight_t: Array, bias: Array) -> Array:
+    # x Wᵀ + b, computed as x · weight_t (weight_t = Wᵀ, the caller's contract)
+    return x @ weight_t + bias
+
+
+def _affine_jvp(primals: tuple, tangents: tuple) -> tuple[Array, Array]:
+    # The tangent is written with W, not weight_t: reverse mode transposes it into g · W,
+    # the product that reads W in its stored order. weight_t's tangent is left out (it stands
+    # for Wᵀ, so W's tangent already carries the whole derivative).
+    x, weight, weight_t, bias = primals
+    dx, dw, _, db = tangents
+    out = x @ weight_t + bias
+    parts = []
+    if not isinstance(dx, SymbolicZero):
+        parts.append(_times_transpose(dx, weight))
+    if not isinstance(dw, SymbolicZero):
+        parts.append(_times_transpose(x, dw))
+    if not isinstance(db, SymbolicZero):
+        parts.append(jnp.broadcast_to(db, out.shape))
+    tan = functools.reduce(jnp.add, parts) if parts else jnp.zeros_like(out)
+    return out, tan
+
+
+_affine.defjvp(_affine_jvp, symbolic_zeros=True)
+
+
 def decode_sixd(
-    params: VPoserParams, z: Float[Array, "*batch latent"]
+    params: VPoserParams,
+    z: Float[Array, "*batch latent"],
+    weights: DecoderWeights | None = None,
 ) -> Float[Array, "*batch 21 6"]:
-    """Decoder MLP up to its 126 outputs, grouped as 6 consecutive numbers per joint."""
+    """Decoder MLP up to its 126 outputs, grouped as 6 consecutive numbers per joint
+    (``weights``: :func:`decoder_weights` of ``params``, or ``None``)."""
     s = leaky_slope(params.version)
-    h = _leaky(params.dec_fc1(z), s)
-    h = _leaky(params.dec_fc2(h), s)
-    out = params.dec_out(h)
+    if weights is None:
+        layer = lambda lin, _, x: lin(x)  # noqa: E731
+    else:
+        layer = lambda lin, wt, x: _affine(x, lin.weight, wt, lin.bias)  # noqa: E731
+    h = _leaky(layer(params.dec_fc1, None if weights is None else weights.fc1, z), s)
+    h = _leaky(layer(params.dec_fc2, None if weights is None else weights.fc2, h), s)
+    out = layer(params.dec_out, None if weights is None else weights.out, h)
     return out.reshape(*out.shape[:-1], NUM_JOINTS, 6)
 
 
 @jax.jit
 def decode(
-    params: VPoserParams, z: Float[Array, "*batch latent"]
+    params: VPoserParams,
+    z: Float[Array, "*batch latent"],
+    weights: DecoderWeights | None = None,
 ) -> tuple[Float[Array, "*batch 21 3"], Float[Array, "*batch 21 3 3"]]:
     """Decoder of VPoser in eval mode: latent → (axis-angle (21, 3), rotations (21, 3, 3)).
 
     The 126 outputs are read per joint as a 3×2 matrix (row-major) and orthonormalised by
     Gram–Schmidt (6D representation, :func:`jsmplx._rotations.sixd_to_matrix`); axis-angle is
     recovered by the quaternion four-case method as torchgeometry does. Leading batch
-    dimensions are allowed. Jitted; ``params.version`` is static.
+    dimensions are allowed. Jitted; ``params.version`` is static. ``weights``: the
+    :func:`decoder_weights` of ``params`` (the same function, value and derivatives, also
+    with respect to ``params``; faster inside a solver's loop), or ``None``.
     """
-    rot = sixd_to_matrix(decode_sixd(params, z))
+    rot = sixd_to_matrix(decode_sixd(params, z, weights))
     return matrix_to_axis_angle(rot), rot
 
 
