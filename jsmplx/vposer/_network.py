@@ -209,13 +209,14 @@ def decode_sixd(
     """Decoder MLP up to its 126 outputs, grouped as 6 consecutive numbers per joint
     (``weights``: :func:`decoder_weights` of ``params``, or ``None``)."""
     s = leaky_slope(params.version)
-    if weights is None:
-        layer = lambda lin, _, x: lin(x)  # noqa: E731
-    else:
-        layer = lambda lin, wt, x: _affine(x, lin.weight, wt, lin.bias)  # noqa: E731
-    h = _leaky(layer(params.dec_fc1, None if weights is None else weights.fc1, z), s)
-    h = _leaky(layer(params.dec_fc2, None if weights is None else weights.fc2, h), s)
-    out = layer(params.dec_out, None if weights is None else weights.out, h)
+    w_t = (None,) * 3 if weights is None else (weights.fc1, weights.fc2, weights.out)
+
+    def layer(lin: Linear, t: Array | None, x: Array) -> Array:
+        return lin(x) if t is None else _affine(x, lin.weight, t, lin.bias)
+
+    h = _leaky(layer(params.dec_fc1, w_t[0], z), s)
+    h = _leaky(layer(params.dec_fc2, w_t[1], h), s)
+    out = layer(params.dec_out, w_t[2], h)
     return out.reshape(*out.shape[:-1], NUM_JOINTS, 6)
 
 
