@@ -9,7 +9,8 @@ quaternion → axis-angle step).
 The second table times what a fit evaluates at every L-BFGS step, for the row counts a fit
 runs (1 row: one hypothesis; 2: the rows kept after the search's pruning; 8: the default
 hypotheses): the value and gradient in ``z`` of the decoder alone, and of the stage objective
-(``jsmplx.objective``, embedded body, stage 3 and stage 5 weights), each with the decoder's
+(``jsmplx.objective``, embedded body, stage 3 weights on the face-free joints model as the
+fit runs them, and stage 5 weights), each with the decoder's
 weights in torch's ``(out, in)`` layout only (the baseline) and with
 ``jsmplx.vposer.decoder_weights`` beside them (``BodyPrior.decoder``, what the fit programs use).
 Results are appended to ``benchmarks/RESULTS.md``.
@@ -24,6 +25,7 @@ import os
 import time
 from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,6 +80,10 @@ def _alternated(a: Any, b: Any, calls: int = 200, rounds: int = 7) -> tuple[floa
     return best[0], best[1]
 
 
+def _face_free(problem: Any) -> Any:
+    return eqx.tree_at(lambda p: p.joints, problem, problem.joints_no_face)
+
+
 def _layouts_table(params: vposer.VPoserParams) -> str:
     """Value and gradient per evaluation (ms) of the decoder and of the stage objective, with
     and without the decoder's transposed weights, at 1, 2 and 8 rows (module docstring)."""
@@ -114,20 +120,24 @@ def _layouts_table(params: vposer.VPoserParams) -> str:
              "`decoder_weights` beside them:", "",
              "| rows | what | baseline (ms) | with `decoder_weights` (ms) | speed-up | "
              "max relative gradient difference |", "|---:|---|---:|---:|---:|---:|"]  # fmt: skip
+    value = lambda vv, pr, w: jsmplx.objective(vv, data, w, pr)[0]  # noqa: E731
+    f = jax.jit(jax.vmap(jax.value_and_grad(value), (0, None, None)))
     for rows in (1, 2, 8):
         v = variables(rows)
-        cases = [("decoder", lambda pr, v=v: dec(v.body, pr.prior.decoder))]
+        cases = [("decoder", lambda pr, v=v: dec(v.body, pr.prior.decoder), plain, both)]
         for k in (2, 4):
-            value = lambda vv, pr, w: jsmplx.objective(vv, data, w, pr)[0]  # noqa: E731
-            f = jax.jit(jax.vmap(jax.value_and_grad(value), (0, None, None)))
             w = jsmplx.stage(sched, k)
-            cases.append((f"objective, stage {k + 1}", lambda pr, v=v, f=f, w=w: f(v, pr, w)))
-        for name, fn in cases:
-            ga = jax.tree_util.tree_leaves(fn(plain)[1])
-            gb = jax.tree_util.tree_leaves(fn(both)[1])
+            # stage 3 as the fit evaluates it: face keypoints weigh 0, so on the joints model
+            # without the landmark corners (FitProblem.joints_no_face); built once, not per call
+            pa, pb = (plain, both) if k == 4 else (_face_free(plain), _face_free(both))
+            name = f"objective, stage {k + 1}" + (" (face-free)" if k < 4 else "")
+            cases.append((name, lambda pr, v=v, w=w: f(v, pr, w), pa, pb))
+        for name, fn, pa, pb in cases:
+            ga = jax.tree_util.tree_leaves(fn(pa)[1])
+            gb = jax.tree_util.tree_leaves(fn(pb)[1])
             rel = max(float(jnp.abs(a - b).max() / (jnp.abs(a).max() + 1e-30))
                       for a, b in zip(ga, gb, strict=True))  # fmt: skip
-            t_a, t_b = _alternated(lambda fn=fn: fn(plain), lambda fn=fn: fn(both))
+            t_a, t_b = _alternated(lambda fn=fn, pa=pa: fn(pa), lambda fn=fn, pb=pb: fn(pb))
             lines.append(f"| {rows} | {name} | {t_a * 1e3:.3f} | {t_b * 1e3:.3f} | "
                          f"{t_a / t_b:.2f}× | {rel:.1e} |")  # fmt: skip
     return "\n".join(lines)

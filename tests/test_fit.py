@@ -233,8 +233,15 @@ def test_decoder_weights_leave_the_stage_objective_unchanged(model, batch):
     # (measured: losses 8e-13 relative apart after stage 2, 1e-7 after stage 5; joints 3.5e-5 m)
     orient = jnp.asarray(np.tile(initial_orientations(False), (3, 1)), jnp.float64)
     assert FitOptions().decoder_weights
+    no_copy = dataclasses.replace(OPTS, decoder_weights=False)
+    # the option reaches the program: its copy is one optimisation barrier more (the results
+    # below would also agree if the option did nothing)
+    barriers = lambda o: str(jax.make_jaxpr(  # noqa: E731
+        lambda dd: fit_rows(problem, sched, dd, orient, o).loss)(data)
+    ).count("optimization_barrier")
+    assert barriers(OPTS) == barriers(no_copy) + 1
     on = fit_rows(problem, sched, data, orient, OPTS)
-    off = fit_rows(problem, sched, data, orient, dataclasses.replace(OPTS, decoder_weights=False))
+    off = fit_rows(problem, sched, data, orient, no_copy)
     np.testing.assert_array_equal(np.asarray(on.stage_steps), np.asarray(off.stage_steps))
     lo, lf = np.asarray(on.stage_losses), np.asarray(off.stage_losses)
     np.testing.assert_allclose(lo[:, :3], lf[:, :3], rtol=2e-12)

@@ -186,7 +186,7 @@ def _affine_jvp(primals: tuple, tangents: tuple) -> tuple[Array, Array]:
     # for Wᵀ, so W's tangent already carries the whole derivative).
     x, weight, weight_t, bias = primals
     dx, dw, _, db = tangents
-    out = x @ weight_t + bias
+    out = _affine.fun(x, weight, weight_t, bias)
     parts = []
     if not isinstance(dx, SymbolicZero):
         parts.append(_times_transpose(dx, weight))
