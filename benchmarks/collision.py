@@ -87,6 +87,16 @@ def main(argv=None) -> int:
     def detect_in_program(t):  # baseline: the masks built from part_parents in the program
         return C.find_collisions(t, MAX_COLLISIONS, **kw_base, **TUNED)
 
+    # the fixed leaf order of the fit (jsmplx.self_collision): built once from the rest pose
+    v_rest, f_rest, p_rest = demo_body(arm_flex=0.0, contact=False, torso_subdiv=4,
+                                       head_subdiv=4, limb_subdiv=3, hand_subdiv=2,
+                                       n_faces=N_FACES)  # fmt: skip
+    assert np.array_equal(f_rest, f) and np.array_equal(p_rest, parts)
+    tree = C.leaf_tree(f, v_rest, parts, np.asarray(parents))
+
+    def detect_refit(t):
+        return C.find_collisions(t, MAX_COLLISIONS, tree=tree, **TUNED)
+
     def penalty(t, pairs):
         return jax.value_and_grad(C.penetration_penalty)(t, pairs)
 
@@ -114,6 +124,12 @@ def main(argv=None) -> int:
     assert np.array_equal(np.asarray(det_p(tri)[0]), np.asarray(pairs))
     rows.append(("1", "detection, part masks built in the program (baseline)",
                  *_times(lambda: det_p(tri), args.reps), 1))  # fmt: skip
+    det_r = jax.jit(detect_refit)
+    rpairs, rcount, _ = det_r(tri)
+    assert {tuple(p) for p in np.asarray(rpairs)[: int(rcount)]} == {
+        tuple(p) for p in np.asarray(pairs)[: int(count)]}, "the refitted tree found other pairs"
+    rows.append(("1", "detection, fixed leaf order (`leaf_tree` of the rest pose)",
+                 *_times(lambda: det_r(tri), args.reps), 1))  # fmt: skip
     rows.append(("1", "penalty + gradient (pairs given)", *t_pen, 1))
     rows.append(("1", "detection + penalty + gradient", *t_both, 1))
 
@@ -186,6 +202,8 @@ def main(argv=None) -> int:
         f"XLA buffers (arguments + outputs + temporaries): {mem_both:.1f} MiB at B = 1, "
         f"{mem_vboth:.1f} MiB at B = {args.batch}; process peak RSS {peak_rss:.0f} MiB.",
     ]
+    if not args.quick:
+        lines += ["", _refit_table(args.reps)]
     body = "\n".join(lines)
     print(env_line())
     print(body)
@@ -193,6 +211,83 @@ def main(argv=None) -> int:
         cmd = command_line("collision", argv)
         append_results("Collision", body, cmd)
     return 0
+
+
+def _refit_table(reps: int, n_poses: int = 32) -> str:
+    """The fit's detections with the fixed leaf order (``jsmplx.self_collision``'s default)
+    against a Morton tree rebuilt per pose (``tree=None``), on the embedded procedural body of
+    official size in ``n_poses`` random poses (``jsmplx.sample_body_poses``, seed 11): pairs,
+    node pairs kept per level, and time per detection of 2 meshes inside one compiled loop
+    (the fit's form: under ``lax.map``, buffers kept across iterations), alternated."""
+    import dataclasses
+
+    import jsmplx
+    from jsmplx import synthetic
+
+    model = jsmplx.load_model(synthetic.model_path(layout="smplx"))
+    refit = jsmplx.self_collision(model)
+    rebuilt = dataclasses.replace(refit, tree=None)
+    poses = jnp.asarray(jsmplx.sample_body_poses(n_poses, 11), jnp.float32)
+    verts = jax.jit(jax.vmap(lambda q: jsmplx.forward(
+        model, jsmplx.SMPLXParams(body_pose=q)).vertices))(poses)  # fmt: skip
+
+    def levels(sc: jsmplx.SelfCollision):
+        def one(v):
+            tri = v[sc.faces]
+            caps = (sc.max_collisions, None, None, None, C.SMPLX_IGNORED_PART_PAIRS, sc.margin,
+                    sc.node_capacity, sc.max_pairs, sc.max_candidates)  # fmt: skip
+            if sc.tree is not None:
+                return _detect(tri, *caps, None, sc.tree)
+            return _detect(tri, sc.max_collisions, sc.faces, sc.face_parts, sc.part_parents,
+                           *caps[4:], sc.part_bits)  # fmt: skip
+        return jax.jit(jax.vmap(one))(verts)
+
+    a, b = levels(rebuilt), levels(refit)
+    ok = ~np.asarray(a[2]) & ~np.asarray(b[2])
+    sets = lambda r, i: {tuple(p) for p in np.asarray(r[0][i])[: int(r[1][i])]}  # noqa: E731
+    same = all(sets(a, i) == sets(b, i) for i in range(n_poses) if ok[i])
+    n_loop = 20
+
+    def looped(sc: jsmplx.SelfCollision):
+        def run(v):
+            def step(i, acc):  # a new input each iteration: nothing is hoisted out of the loop
+                return acc + jnp.sum(jax.vmap(sc.detect)(v + i * 1e-9)[1])
+            return jax.lax.fori_loop(0, n_loop, step, jnp.int32(0))
+        return jax.jit(run)
+
+    fa, fb = looped(rebuilt), looped(refit)
+    two = verts[:2]
+    jax.block_until_ready((fa(two), fb(two)))
+    ta, tb = [], []
+    for _ in range(max(6, reps // 2)):
+        for fn, acc in ((fa, ta), (fb, tb)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(two))
+            acc.append(1e3 * (time.perf_counter() - t0) / n_loop)
+    la, lb = np.asarray(a[3]), np.asarray(b[3])
+    caps = level_capacities(refit.faces.shape[0], refit.node_capacity,
+                            refit.max_pairs, refit.max_candidates)  # fmt: skip
+    return "\n".join([
+        f"The fit's detections (`jsmplx.self_collision` of the embedded procedural body, "
+        f"{refit.faces.shape[0]:,} faces, capacities {refit.node_capacity} / {refit.max_pairs}"
+        f" / {refit.max_candidates}) in {n_poses} random poses (`sample_body_poses`, seed 11): "
+        f"the fixed leaf order of `leaf_tree` (default) against a Morton tree rebuilt for each "
+        f"pose (`tree=None`). Same pairs in every pose where neither overflowed: {same}; "
+        f"poses with an overflow: {int(np.asarray(a[2]).sum())} rebuilt, "
+        f"{int(np.asarray(b[2]).sum())} fixed; poses with a level over its buffer: "
+        f"{int((la > np.asarray(caps)).any(1).sum())} rebuilt, "
+        f"{int((lb > np.asarray(caps)).any(1).sum())} fixed.",
+        "",
+        "| tree | node pairs per level, mean over the poses (levels 8–15) | max (levels 8–15) | "
+        "ms per detection of 2 meshes in a compiled loop, min / median |",
+        "|---|---|---|---:|",
+        f"| rebuilt per pose (Morton) | {la.mean(0)[8:].astype(int).tolist()} | "
+        f"{la.max(0)[8:].tolist()} | {min(ta):.2f} / {np.median(ta):.2f} |",
+        f"| fixed leaf order (default) | {lb.mean(0)[8:].astype(int).tolist()} | "
+        f"{lb.max(0)[8:].tolist()} | {min(tb):.2f} / {np.median(tb):.2f} |",
+        "",
+        f"Refitted against rebuilt (min): **{min(ta) / min(tb):.2f}x** faster.",
+    ])
 
 
 if __name__ == "__main__":

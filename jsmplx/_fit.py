@@ -128,6 +128,11 @@ class FitOptions:
       gradient reading its matrix in stored order. ``False``: torch's ``(out, in)`` layout
       only (the baseline of the measurement in ``benchmarks/RESULTS.md``, "VPoser decoder in
       two layouts"); the results differ by round-off only.
+    - ``collision_tree``: the detections use the collision set-up's fixed leaf order
+      (:attr:`SelfCollision.tree`, which :func:`self_collision` builds from the rest pose) and
+      refit its boxes; ``False``: they sort the faces by Morton code at every detection (the
+      baseline of ``benchmarks/RESULTS.md``, "A fixed leaf order for the collision tree").
+      The same pairs, in another order, so the results differ by round-off.
     """
 
     max_iters: int = 200
@@ -150,6 +155,7 @@ class FitOptions:
     carry_memory: bool = True
     pipeline_stages: bool = True
     decoder_weights: bool = True
+    collision_tree: bool = True
 
     def __post_init__(self) -> None:
         if self.precondition is not None and self.precondition < 0:
@@ -178,12 +184,17 @@ class SelfCollision(eqx.Module):
     buffer is reported by :meth:`detect`. ``part_bits``: the part masks of ``part_parents``
     packed on the host (:func:`jsmplx.collision.part_pair_bits`; :func:`self_collision` sets
     it), so that a detection does not rebuild them; ``None`` builds them in the program.
+    ``tree``: a fixed leaf order of the detection's tree with its part masks
+    (:func:`jsmplx.collision.leaf_tree` of the rest pose; :func:`self_collision` sets it), so
+    that a detection refits the boxes instead of sorting the faces again: the same pairs, in
+    another order; ``None`` sorts them at every detection.
     """
 
     faces: Array
     face_parts: Array
     part_parents: Array
     part_bits: Array | None = None
+    tree: _collision.LeafTree | None = None
     max_collisions: int = eqx.field(static=True, default=256)
     sigma: float = eqx.field(static=True, default=1e-4)
     penalize_outside: bool = eqx.field(static=True, default=True)
@@ -194,24 +205,28 @@ class SelfCollision(eqx.Module):
     max_candidates: int | None = eqx.field(static=True, default=4096)
 
     def _operands(self) -> tuple[Array, ...]:
-        """The arrays :meth:`_find` reads after the triangles (``part_bits`` when set)."""
+        """The arrays :meth:`_find` reads after the triangles: the tree's when set, else the
+        faces, their parts, the part parents (and ``part_bits`` when set)."""
+        if self.tree is not None:
+            return tuple(jax.tree_util.tree_leaves(self.tree))
         bits = () if self.part_bits is None else (self.part_bits,)
         return (self.faces, self.face_parts, self.part_parents, *bits)
 
-    def _find(
-        self, tris: Array, faces: Array, parts: Array, parents: Array, *bits: Array
-    ) -> tuple[Array, Array, Array]:
+    def _find(self, tris: Array, *ops: Array) -> tuple[Array, Array, Array]:
+        caps = dict(margin=self.margin, node_capacity=self.node_capacity,
+                    max_pairs=self.max_pairs, max_candidates=self.max_candidates)  # fmt: skip
+        if self.tree is not None:
+            tree = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(self.tree), ops)
+            return _collision.find_collisions(tris, self.max_collisions, tree=tree, **caps)
+        faces, parts, parents, *bits = ops
         return _collision.find_collisions(
             tris,
             self.max_collisions,
             faces=faces,
             face_parts=parts,
             part_parents=parents,
-            margin=self.margin,
-            node_capacity=self.node_capacity,
-            max_pairs=self.max_pairs,
-            max_candidates=self.max_candidates,
             part_bits=bits[0] if bits else None,
+            **caps,
         )
 
     def detect(self, vertices: Float[Array, "V 3"]) -> tuple[Array, Array, Array]:
@@ -224,16 +239,16 @@ class SelfCollision(eqx.Module):
         tris = jax.lax.stop_gradient(vertices[self.faces])
 
         @jax.custom_batching.custom_vmap
-        def run(t, faces, parts, parents, *bits):
-            return self._find(t, faces, parts, parents, *bits)
+        def run(t, *ops):
+            return self._find(t, *ops)
 
         @run.def_vmap
-        def _rule(axis_size, in_batched, t, faces, parts, parents, *bits):
+        def _rule(axis_size, in_batched, t, *ops):
             if not any(in_batched):
-                return self._find(t, faces, parts, parents, *bits), (False, False, False)
+                return self._find(t, *ops), (False, False, False)
             args = [
                 a if b else jnp.broadcast_to(a, (axis_size, *a.shape))
-                for a, b in zip((t, faces, parts, parents, *bits), in_batched, strict=True)
+                for a, b in zip((t, *ops), in_batched, strict=True)
             ]
             if _backend.collision_batching() == "vmap":  # chosen per backend (jsmplx._backend)
                 return jax.vmap(self._find)(*args), (True, True, True)
@@ -261,12 +276,17 @@ def self_collision(
     penalize_outside: bool = True,
     margin: float = 0.0,
     segmentation: tuple[np.ndarray, np.ndarray] | None = None,
+    leaf_order: bool = True,
 ) -> SelfCollision:
     """Collision set-up of a model: face parts from the skinning weights (or a given
     ``(segm, parents)`` segmentation), parents from the kinematic tree. ``margin`` (m) also
     reports pairs closer than it, for reuse while the mesh moves between detections.
     ``max_collisions`` defaults to the backend's pair capacity
-    (:func:`jsmplx._backend.collision_capacity`, 256), which the command line uses too."""
+    (:func:`jsmplx._backend.collision_capacity`, 256), which the command line uses too.
+    ``leaf_order``: the detection's tree keeps one leaf order, by body part and the rest
+    pose (:func:`jsmplx.collision.leaf_tree` of the template), and only refits its boxes
+    (the same pairs; ``False``: sorted by Morton code at every detection, the baseline of
+    ``benchmarks/RESULTS.md``, "A fixed leaf order for the collision tree")."""
     if max_collisions is None:
         max_collisions = _backend.collision_capacity()
     if segmentation is None:
@@ -276,11 +296,16 @@ def self_collision(
         parents = np.asarray(model.parents)
     else:
         parts, parents = segmentation
+    tree = None
+    if leaf_order:
+        tree = _collision.leaf_tree(np.asarray(model.faces), np.asarray(model.v_template),
+                                    np.asarray(parts), np.asarray(parents))  # fmt: skip
     return SelfCollision(
         faces=model.faces,
         face_parts=jax.device_put(np.asarray(parts, np.int32)),
         part_parents=jax.device_put(np.asarray(parents, np.int32)),
         part_bits=jax.device_put(_collision.part_pair_bits(np.asarray(parents))),
+        tree=tree,
         max_collisions=max_collisions,
         max_vertices=max_vertices,
         sigma=sigma,
@@ -698,6 +723,18 @@ def _finish(
     )
 
 
+def _prepared(problem: FitProblem, opts: FitOptions) -> FitProblem:
+    """The problem as a compiled fit uses it: with the decoder's weights copied
+    (``opts.decoder_weights``) and without the collision tree when ``opts.collision_tree`` is
+    off (made once per compiled fit, before its loops)."""
+    if opts.decoder_weights:
+        problem = with_decoder_weights(problem)
+    coll = problem.collision
+    if not opts.collision_tree and coll is not None and coll.tree is not None:
+        problem = dataclasses.replace(problem, collision=dataclasses.replace(coll, tree=None))
+    return problem
+
+
 def _fit_one(
     problem: FitProblem,
     schedule: StageWeights,
@@ -708,8 +745,7 @@ def _fit_one(
 ) -> FitResult:
     """One row from one starting point (orientation; body variable, default the mean pose):
     all stages, no search."""
-    if opts.decoder_weights:
-        problem = with_decoder_weights(problem)
+    problem = _prepared(problem, opts)
     v, data, cam, depth = _start_row(problem, schedule, data, orient0, body0, opts)
     n = schedule.body.shape[0]
     v, _, st = _stage_range(problem, schedule, data, v, 0, n, opts, _empty_memory(v, opts))
@@ -762,8 +798,7 @@ def _fit_persons_flat(
     the remaining stages (``P·M`` rows); per person the row with the lowest final objective
     wins (ties: the earlier hypothesis). No ground truth is used. The rows are one flat
     ``vmap`` (a ``vmap`` of a ``vmap`` crashes XLA's CPU simplifier on this program)."""
-    if opts.decoder_weights:
-        problem = with_decoder_weights(problem)
+    problem = _prepared(problem, opts)
     k = hyp.size
     p = data.focal_length.shape[0]
     m = max(1, min(opts.keep, k))

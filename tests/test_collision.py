@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import pickle
 
 import jax
@@ -216,6 +217,104 @@ def test_rest_pose_body_has_no_pairs_after_filtering():
     p, c, o = _detect(tri, faces=f, face_parts=parts, part_parents=PARENTS)
     assert int(raw) > 0  # shoulders, neck and elbows do intersect ...
     assert int(c) == 0 and not bool(o) and np.all(np.asarray(p) == -1)  # ... and are filtered
+
+
+def test_leaf_tree_finds_the_oracle_pairs():
+    """A fixed leaf order (the tree refitted to each pose) bounds the same triangles as the
+    Morton tree, so it must report exactly the pairs of the all-pairs test: with and without
+    part filtering, built from another pose than the one it detects on, and for a triangle
+    soup ordered by unrelated positions."""
+    v0, f, parts = _body(0)
+    v, f90, parts90 = _body(90)
+    np.testing.assert_array_equal(f, f90)
+    np.testing.assert_array_equal(parts, parts90)
+    filtered = dict(faces=f, face_parts=parts, part_parents=PARENTS)
+    want = _check_against_oracle(v[f], **filtered)
+    tree = C.leaf_tree(f, v0, parts, PARENTS)
+    assert len(tree.masks) == math.ceil(math.log2(len(f))) + 1
+    p, c, o = _detect(jnp.asarray(v[f]), tree=tree)
+    assert not bool(o) and _pairs_set(p, c) == want
+    # without parts: the rest pose's Morton order, the pairs of the unfiltered oracle
+    bare = C.leaf_tree(f, v0)
+    assert bare.masks == ()
+    p, c, o = _detect(jnp.asarray(v[f]), tree=bare)
+    pb, cb, ob = C.find_collisions_brute_force(jnp.asarray(v[f]), MAXC, faces=f)
+    assert not bool(o) and not bool(ob) and _pairs_set(p, c) == _pairs_set(pb, cb)
+    assert len(_pairs_set(pb, cb)) > len(want)
+    # a soup whose leaves are ordered by positions that have nothing to do with its triangles
+    # (a poor tree: buffers that hold every node pair, so that nothing overflows)
+    tri = jnp.asarray(_soup(64, seed=2) * [1.0, 1.0, 0.2])
+    idx = np.arange(3 * len(tri)).reshape(-1, 3)
+    elsewhere = np.random.default_rng(3).random((3 * len(tri), 3))
+    tree_elsewhere = C.leaf_tree(idx, elsewhere)
+    assert not np.array_equal(np.asarray(tree_elsewhere.order), np.arange(len(tri)))
+    p, c, o = C.find_collisions(tri, 512, node_capacity=64, max_candidates=4096,
+                                tree=tree_elsewhere)  # fmt: skip
+    pb, cb, _ = C.find_collisions_brute_force(tri, 512)
+    assert not bool(o) and _pairs_set(p, c) == _pairs_set(pb, cb) and int(cb) > 5
+    # the tree replaces the face arguments, and must be the tree of this mesh
+    with pytest.raises(ValueError, match="tree replaces"):
+        _detect(jnp.asarray(v[f]), tree=tree, faces=f)
+    with pytest.raises(ValueError, match="faces, not"):
+        _detect(jnp.asarray(v[f][:-1]), tree=tree)
+
+
+def test_the_fits_fixed_tree_finds_the_pairs_of_a_tree_rebuilt_per_pose():
+    """``jsmplx.self_collision`` of the embedded official-size body keeps one leaf order (from
+    the rest pose); in posed meshes it reports the pairs that a Morton tree rebuilt for each
+    pose reports, and the penalty on them is the same up to the order of its sum."""
+    import dataclasses
+
+    import jsmplx
+    from jsmplx import synthetic
+
+    model = jsmplx.load_model(synthetic.model_path(layout="smplx"))
+    refit = jsmplx.self_collision(model)
+    assert refit.tree is not None and jsmplx.self_collision(model, leaf_order=False).tree is None
+    rebuilt = dataclasses.replace(refit, tree=None)
+    poses = jnp.asarray(jsmplx.sample_body_poses(4, 13), jnp.float32)
+    verts = jax.jit(jax.vmap(lambda q: jsmplx.forward(
+        model, jsmplx.SMPLXParams(body_pose=q)).vertices))(poses)  # fmt: skip
+    a = jax.jit(jax.vmap(refit.detect))(verts)
+    b = jax.jit(jax.vmap(rebuilt.detect))(verts)
+    np.testing.assert_array_equal(np.asarray(a[1]), np.asarray(b[1]))
+    assert not np.asarray(a[2]).any() and not np.asarray(b[2]).any()
+    assert (np.asarray(a[1]) > 50).sum() == 2  # measured: 78 and 194 pairs in two poses
+    pen = jax.jit(lambda v, p: refit.penalty(v, p))
+    for i in range(4):
+        assert _pairs_set(a[0][i], a[1][i]) == _pairs_set(b[0][i], b[1][i])
+        ea, eb = float(pen(verts[i], a[0][i])), float(pen(verts[i], b[0][i]))
+        np.testing.assert_allclose(ea, eb, rtol=1e-5)
+        assert (ea > 0) == (int(a[1][i]) > 0)
+
+
+def test_leaf_order_keeps_each_limb_together():
+    """The parts are ranked by a depth-first walk of the kinematic tree: every part's
+    descendants take the ranks right after it, so a limb's faces are consecutive leaves."""
+    from jsmplx.collision._bvh import _kinematic_rank
+
+    parents = np.asarray(C.SMPLX_PARENTS)
+    rank = _kinematic_rank(parents)
+    assert sorted(rank) == list(range(len(parents)))
+    for p in range(len(parents)):
+        below = [q for q in range(len(parents)) if _is_below(q, p, parents)]
+        assert sorted(rank[below]) == list(range(rank[p] + 1, rank[p] + 1 + len(below)))
+    v0, f, parts = _body(0)
+    tree = C.leaf_tree(f, v0, parts, PARENTS)
+    order = np.asarray(tree.order)
+    assert sorted(order) == list(range(len(f)))
+    leaf_rank = rank[parts[order]]
+    assert np.all(np.diff(leaf_rank) >= 0)  # part-major
+    np.testing.assert_array_equal(np.asarray(tree.corners)[: len(f)], f[order])
+    assert np.all(np.asarray(tree.corners)[len(f):] == -1)
+
+
+def _is_below(q, p, parents):
+    while parents[q] >= 0:
+        q = parents[q]
+        if q == p:
+            return True
+    return False
 
 
 @jax.jit

@@ -307,6 +307,30 @@ def test_pair_mesh_penalty_equals_full_mesh_penalty(model):
     assert bool(small.overflow)
 
 
+def test_collision_tree_option_reaches_the_fit(model, batch):
+    """``FitOptions.collision_tree`` (default on) keeps the set-up's fixed leaf order in the
+    compiled fit, whose detections then sort nothing; off, each detection sorts its faces by
+    Morton code (two radix passes). The pairs are the same either way (tests/test_collision.py
+    checks them against the all-pairs oracle); the soup of this model overflows every buffer,
+    so its fits are not compared here."""
+    from jsmplx._fit import self_collision
+
+    coll = self_collision(model, max_collisions=64, max_vertices=384)
+    problem = make_problem(model, BodyPrior(kind="l2"), collision=coll)
+    sched = default_schedule(jnp.float64)
+    data, _ = prepare_frames(batch, np.tile([1000.0, 800.0], (3, 1)), dtype=np.float64)
+    orient = jnp.asarray(np.tile(initial_orientations(False), (3, 1)), jnp.float64)
+    on = dataclasses.replace(OPTS, use_collision=True).for_schedule(sched)
+    assert on.collision_tree and FitOptions().collision_tree
+    off = dataclasses.replace(on, collision_tree=False)
+    sorts = lambda o: str(jax.make_jaxpr(  # noqa: E731
+        lambda dd: fit_rows(problem, sched, dd, orient, o).loss)(data)).count("sort[")  # fmt: skip
+    # the program detects at two places (the collision stages' blocks, the final mesh), and
+    # without the tree each detection sorts twice (two radix passes); the one sort left with
+    # the tree is pair_mesh's (the distinct corner vertices of the pairs)
+    assert sorts(on) == 1 and sorts(off) == 1 + 2 * 2
+
+
 def test_camera_objective_rigid_root_equals_full_forward(model):
     """The camera stage's shortcut (joints rotated rigidly about the root joint) against the
     full forward pass, value and gradient, for a random non-mean body."""

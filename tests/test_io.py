@@ -8,6 +8,7 @@ import pathlib
 import pickle
 import warnings
 
+import jax
 import numpy as np
 import pytest
 from PIL import Image
@@ -591,6 +592,10 @@ def test_command_line_engine_fits_the_problem_of_jsmplx_fit() -> None:
     assert mine.max_collisions == jsmplx.backend_choices().collision_capacity
     for k in ("faces", "face_parts", "part_parents", "part_bits"):
         np.testing.assert_array_equal(np.asarray(getattr(mine, k)), np.asarray(getattr(api, k)))
+    assert mine.tree is not None and api.tree is not None  # the fixed leaf order of the fit
+    for a, b in zip(jax.tree_util.tree_leaves(mine.tree), jax.tree_util.tree_leaves(api.tree),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_config_file_errors(tmp_path: pathlib.Path) -> None:

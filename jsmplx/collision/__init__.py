@@ -1,14 +1,18 @@
 """Self-collision penalizer of SMPLify-X (REFERENCE §7, supplementary §2).
 
 Detection (no gradient): :func:`find_collisions` builds a linear BVH over the posed triangles
-inside ``jit`` and returns the intersecting face pairs, filtered by body part.
+inside ``jit`` and returns the intersecting face pairs, filtered by body part; with a
+:class:`LeafTree` (:func:`leaf_tree`, built once from the rest pose) it keeps one leaf order and
+refits the boxes of each pose.
 Penalty (differentiable): :func:`penetration_penalty` evaluates the conical distance field of
 eq. (1)–(4) on those pairs.
 """
 
 from ._brute import find_collisions_brute_force as find_collisions_brute_force
+from ._bvh import LeafTree as LeafTree
 from ._bvh import _detect as find_collisions_with_level_counts
 from ._bvh import find_collisions as find_collisions
+from ._bvh import leaf_tree as leaf_tree
 from ._bvh import level_capacities as level_capacities
 from ._bvh import morton_codes as morton_codes
 from ._bvh import morton_order as morton_order
@@ -43,6 +47,8 @@ __all__ = [
     "morton_codes",
     "morton_order",
     "level_capacities",
+    "LeafTree",
+    "leaf_tree",
     "filter_pairs",
     "part_pair_mask",
     "part_pair_bits",

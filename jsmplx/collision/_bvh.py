@@ -5,22 +5,34 @@ Triangles are ordered by the 30-bit Morton code of their centroids (Karras 2012,
 ``[i·2^(D-l), (i+1)·2^(D-l))``, depth ``D = ⌈log2 F⌉``), so its boxes are reshape-and-reduce of the
 level below. A level-synchronous dual-tree self-traversal keeps the overlapping node pairs
 ``(a ≤ b)`` of each level in a fixed-capacity buffer, compacted by a cumulative sum. Surviving leaf
-pairs go through the exact separating-axis test (:mod:`._tritri`).
+pairs go through the exact separating-axis test (:mod:`._tritri`). For a mesh that deforms with
+a skeleton, a :class:`LeafTree` (:func:`leaf_tree`) fixes the leaf order once, from the rest pose
+and the body parts, and a detection only refits the boxes.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._parts import SMPLX_IGNORED_PART_PAIRS, _mask_bits, part_pair_mask
+from ._fold import fold
+from ._parts import SMPLX_IGNORED_PART_PAIRS, _mask_bits, part_pair_bits, part_pair_mask
 from ._tritri import triangles_intersect
 
-__all__ = ["morton_codes", "morton_order", "find_collisions", "level_capacities"]
+__all__ = [
+    "morton_codes",
+    "morton_order",
+    "find_collisions",
+    "level_capacities",
+    "LeafTree",
+    "leaf_tree",
+]
 
 _MORTON_BITS = 10  # per axis: 30-bit codes
 _LOOP_CAPACITY = 1024  # levels with buffers up to this size share one loop body
@@ -72,6 +84,87 @@ def morton_order(codes: Int[Array, " N"]) -> Int[Array, " N"]:
         key = jax.lax.sort((chunk << jnp.uint32(k)) | iota)
         perm = perm[key & pos_mask]
     return perm.astype(jnp.int32)
+
+
+class LeafTree(NamedTuple):
+    """A fixed leaf order for the implicit tree of :func:`find_collisions`, with what depends
+    only on it: the refit form of the BVH for a mesh that deforms (van den Bergen 1997, "Efficient
+    collision detection of complex deformable models using AABB trees", Sec. 4: keep the tree,
+    recompute its boxes). Built once on the host by :func:`leaf_tree`.
+
+    ``order``: face ``order[i]`` is leaf i. ``corners``: the vertex indices of the leaves,
+    padded to ``2^D`` rows with -1. ``masks``: per level ``0 … D`` the part masks
+    ``[own | partner]`` of its nodes, shape ``(2^l, 2W)`` ``uint32`` (:func:`part_pair_bits` of
+    the leaves, or-ed up the tree); empty without part filtering.
+    """
+
+    order: Int[Array, " F"]
+    corners: Int[Array, "L 3"]
+    masks: tuple[Array, ...]
+
+
+def _kinematic_rank(parents: np.ndarray) -> np.ndarray:
+    """Rank of each part in a depth-first walk of its kinematic tree (children in index
+    order): a limb's parts are consecutive, pelvis–thigh–shin–foot, shoulder–arm–hand–fingers."""
+    n = len(parents)
+    kids: list[list[int]] = [[] for _ in range(n)]
+    roots = []
+    for j, p in enumerate(parents):
+        (kids[int(p)] if 0 <= p < n else roots).append(j)
+    walk: list[int] = []
+    stack = roots[::-1]
+    while stack:
+        j = stack.pop()
+        walk.append(j)
+        stack.extend(kids[j][::-1])
+    rank = np.full(n, n, np.int64)
+    rank[np.asarray(walk, np.int64)] = np.arange(len(walk))
+    return rank
+
+
+def leaf_tree(
+    faces: np.ndarray,
+    rest_vertices: np.ndarray,
+    face_parts: np.ndarray | None = None,
+    part_parents: np.ndarray | None = None,
+    ignored_part_pairs: tuple[tuple[int, int], ...] = SMPLX_IGNORED_PART_PAIRS,
+) -> LeafTree:
+    """The :class:`LeafTree` of a mesh whose triangles move with a skeleton (host-side, outside
+    ``jit``; once per mesh topology).
+
+    Leaves are ordered by body part, the parts in depth-first order of the kinematic tree of
+    ``part_parents``, and within a part by the Morton code of the face centroids in
+    ``rest_vertices`` (then by index). A part moves nearly rigidly, so the subtrees over its
+    faces stay compact in every pose, and kinematic neighbours share the subtrees above them.
+    On the official-size procedural body in 32 random poses this tree kept 3,763 node pairs on
+    the mean at level 13 where a Morton tree rebuilt for each pose kept 7,654, and found the
+    same pairs (``benchmarks/RESULTS.md``, "A fixed leaf order for the collision tree").
+    Without parts the order is the rest pose's Morton order and no masks are kept.
+    """
+    faces = np.asarray(faces, np.int64)
+    v = np.asarray(rest_vertices, np.float64)
+    n_faces = faces.shape[0]
+    depth = max(0, math.ceil(math.log2(max(n_faces, 1))))
+    pad = (1 << depth) - n_faces
+    codes = np.asarray(morton_codes(jnp.asarray(v[faces].mean(1), jnp.float32))).astype(np.int64)
+    if face_parts is None:
+        order = np.lexsort((np.arange(n_faces), codes))
+        masks: tuple[Array, ...] = ()
+    else:
+        if part_parents is None:
+            raise ValueError("face_parts needs part_parents")
+        parts = np.asarray(face_parts, np.int64)
+        rank = _kinematic_rank(np.asarray(part_parents, np.int64))
+        order = np.lexsort((np.arange(n_faces), codes, rank[parts]))
+        bits = part_pair_bits(np.asarray(part_parents), ignored_part_pairs)
+        level = np.concatenate([bits[parts[order]], np.zeros((pad, bits.shape[1]), np.uint32)])
+        levels = [level]
+        for lvl in range(depth - 1, -1, -1):
+            kids = levels[-1].reshape(1 << lvl, 2, -1)
+            levels.append(kids[:, 0] | kids[:, 1])
+        masks = tuple(jnp.asarray(m) for m in levels[::-1])
+    corners = np.concatenate([faces[order], np.full((pad, 3), -1)]).astype(np.int32)
+    return LeafTree(jnp.asarray(order, jnp.int32), jnp.asarray(corners), masks)
 
 
 def level_capacities(
@@ -138,6 +231,7 @@ def _detect(
     max_pairs: int | None,
     max_candidates: int | None,
     part_bits: Int[Array, "P W2"] | None = None,
+    tree: LeafTree | None = None,
 ):
     """Body of :func:`find_collisions`; also returns the per-level pair counts (for benchmarks)."""
     n_faces = triangles.shape[0]
@@ -152,28 +246,42 @@ def _detect(
 
     dtype = triangles.dtype
     tri = jax.lax.stop_gradient(triangles)
-    # Step 1 (Karras 2012, Sec. 3): Morton codes of the centroids, sorted.
-    order = morton_order(morton_codes(tri.mean(1)))
+    if tree is not None:
+        if any(a is not None for a in (faces, face_parts, part_parents, part_bits)):
+            raise ValueError("tree replaces faces, face_parts, part_parents and part_bits")
+        if tree.order.shape != (n_faces,) or tree.corners.shape != (n_leaves, 3):
+            raise ValueError(f"tree is for {tree.order.shape[0]} faces, not {n_faces}")
+        if len(tree.masks) not in (0, depth + 1):
+            raise ValueError(f"tree has {len(tree.masks)} mask levels, not {depth + 1}")
+        order = tree.order  # Step 1 done once, on the host (leaf_tree)
+    else:
+        # Step 1 (Karras 2012, Sec. 3): Morton codes of the centroids, sorted.
+        order = morton_order(morton_codes(fold(jnp.add, tri, 1) / 3))
     tri_s = tri[order]
     # Step 2: leaf boxes [lo, hi] (inflated by margin/2, so boxes within `margin` overlap),
     # padded to 2^D with empty boxes (+inf, -inf) that overlap nothing; the boxes of level l are
     # the reshape-and-reduce of level l + 1.
     half = jnp.asarray(margin / 2, dtype)
     pad = n_leaves - n_faces
-    lo = jnp.concatenate([tri_s.min(1) - half, jnp.full((pad, 3), jnp.inf, dtype)])
-    hi = jnp.concatenate([tri_s.max(1) + half, jnp.full((pad, 3), -jnp.inf, dtype)])
+    lo = jnp.concatenate([fold(jnp.minimum, tri_s, 1) - half, jnp.full((pad, 3), jnp.inf, dtype)])
+    hi = jnp.concatenate([fold(jnp.maximum, tri_s, 1) + half, jnp.full((pad, 3), -jnp.inf, dtype)])
     boxes = [jnp.concatenate([lo, hi], -1)]
     for lvl in range(depth - 1, -1, -1):
         kids = boxes[-1].reshape(1 << lvl, 2, 6)
-        boxes.append(jnp.concatenate([kids[:, :, :3].min(1), kids[:, :, 3:].max(1)], -1))
+        boxes.append(jnp.concatenate(
+            [fold(jnp.minimum, kids[:, :, :3], 1), fold(jnp.maximum, kids[:, :, 3:], 1)], -1
+        ))
     boxes = boxes[::-1]
 
     # Part masks [own | partner]: bits of the parts under a node, and of the parts that any of
     # them may collide with; a node pair can hold an allowed face pair iff partner_a & own_b.
-    use_parts = face_parts is not None
-    if part_bits is not None and not use_parts:
+    use_parts = face_parts is not None or (tree is not None and len(tree.masks) > 0)
+    if part_bits is not None and face_parts is None:
         raise ValueError("part_bits needs face_parts")
-    if use_parts:
+    if tree is not None and use_parts:
+        masks = list(tree.masks)
+        n_words = masks[0].shape[1] // 2
+    elif use_parts:
         if part_bits is not None:  # built on the host (part_pair_bits)
             bits = jnp.asarray(part_bits, jnp.uint32)
             if bits.ndim != 2 or bits.shape[1] % 2:
@@ -190,7 +298,9 @@ def _detect(
             masks.append(kids[:, 0] | kids[:, 1])
         masks = masks[::-1]
 
-    if faces is not None:
+    if tree is not None:
+        corners = tree.corners
+    elif faces is not None:
         corners = jnp.concatenate([jnp.asarray(faces, jnp.int32)[order], jnp.full((pad, 3), -1)])
     else:  # identical corner positions stand for shared vertices
         corners = jnp.concatenate([tri_s, jnp.full((pad, 3, 3), jnp.nan, dtype)])
@@ -217,7 +327,7 @@ def _detect(
         if leaf:  # pairs sharing a vertex are skipped
             kid_corners = corners.reshape((n_leaves // 2, 2) + corners.shape[1:])
             va, vb = kid_corners[a], kid_corners[b]
-            if faces is not None:
+            if faces is not None or tree is not None:
                 eq = va[:, :, None, :, None] == vb[:, None, :, None, :]
             else:
                 eq = jnp.all(va[:, :, None, :, None] == vb[:, None, :, None, :], -1)
@@ -302,6 +412,7 @@ def find_collisions(
     max_pairs: int | None = None,
     max_candidates: int | None = None,
     part_bits: Int[Array, "P W2"] | None = None,
+    tree: LeafTree | None = None,
 ) -> tuple[Int[Array, "max_collisions 2"], Int[Array, ""], Bool[Array, ""]]:
     """Intersecting triangle pairs of one mesh (no gradient): ``pairs, count, overflow``.
 
@@ -329,6 +440,11 @@ def find_collisions(
         part_bits: the packed part masks of ``part_parents`` and ``ignored_part_pairs``
             (:func:`jsmplx.collision.part_pair_bits`, built once on the host); when given,
             ``part_parents`` is not read. The same pairs; the detection does not rebuild them.
+        tree: a fixed leaf order with its part masks and corner indices (:func:`leaf_tree`,
+            built once on the host from the rest pose) in place of ``faces``, ``face_parts``,
+            ``part_parents`` and ``part_bits``: step (1) is skipped and step (2) only refits the
+            boxes. The same pairs as the Morton tree (any leaf order bounds the same
+            triangles), in another order unless a buffer overflows.
 
     Returns:
         ``pairs`` (max_collisions, 2) int32 with ``pairs[k, 0] < pairs[k, 1]``, each pair once,
@@ -348,5 +464,6 @@ def find_collisions(
         max_pairs,
         max_candidates,
         part_bits,
+        tree,
     )
     return pairs, count, overflow

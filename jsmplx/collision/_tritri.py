@@ -13,6 +13,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from ._fold import fold
+
 __all__ = ["triangles_intersect"]
 
 
@@ -62,8 +64,8 @@ def triangles_intersect(
     axes = jnp.concatenate([n1[..., None, :], n2[..., None, :], ee, ne], -2)  # (..., 23, 3)
     pp = _dot(axes[..., :, None, :], p[..., None, :, :])  # (..., 23, 3)
     qq = _dot(axes[..., :, None, :], q[..., None, :, :])
-    pmin, pmax = pp.min(-1), pp.max(-1)
-    qmin, qmax = qq.min(-1), qq.max(-1)
+    pmin, pmax = fold(jnp.minimum, pp, -1), fold(jnp.maximum, pp, -1)
+    qmin, qmax = fold(jnp.minimum, qq, -1), fold(jnp.maximum, qq, -1)
     if isinstance(margin, int | float) and margin == 0:
         sep = (pmax < qmin) | (qmax < pmin)
     else:
