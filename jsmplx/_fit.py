@@ -246,12 +246,15 @@ class SelfCollision(eqx.Module):
         def _rule(axis_size, in_batched, t, *ops):
             if not any(in_batched):
                 return self._find(t, *ops), (False, False, False)
+            if _backend.collision_batching() == "vmap":  # chosen per backend (jsmplx._backend)
+                # unbatched operands (faces, parts, the tree's masks) stay unbatched: broadcast
+                # to the batch, the tree's 1.5 MB would be copied per mesh
+                axes = tuple(0 if b else None for b in in_batched)
+                return jax.vmap(self._find, in_axes=axes)(t, *ops), (True, True, True)
             args = [
                 a if b else jnp.broadcast_to(a, (axis_size, *a.shape))
                 for a, b in zip((t, *ops), in_batched, strict=True)
             ]
-            if _backend.collision_batching() == "vmap":  # chosen per backend (jsmplx._backend)
-                return jax.vmap(self._find)(*args), (True, True, True)
             return jax.lax.map(lambda a: self._find(*a), tuple(args)), (True, True, True)
 
         return run(tris, *self._operands())

@@ -45,12 +45,16 @@ def test_cpu_device_count_is_a_power_of_two_that_divides_the_cpu_batch() -> None
     assert 1 <= jsmplx.cpu_device_count() <= max(1, os.cpu_count() or 1)
 
 
-def test_vmap_detection_equals_map(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("fixed_tree", [False, True])
+def test_vmap_detection_equals_map(monkeypatch: pytest.MonkeyPatch, fixed_tree: bool) -> None:
     v, f, parts = demo_body(arm_flex=2.2, torso_subdiv=2, head_subdiv=1, limb_subdiv=1)
+    v0 = demo_body(arm_flex=0.0, torso_subdiv=2, head_subdiv=1, limb_subdiv=1)[0]
+    parents = np.asarray(C.SMPLX_PARENTS)
     sc = SelfCollision(
         faces=jnp.asarray(f, jnp.int32),
         face_parts=jnp.asarray(parts, jnp.int32),
-        part_parents=jnp.asarray(np.asarray(C.SMPLX_PARENTS), jnp.int32),
+        part_parents=jnp.asarray(parents, jnp.int32),
+        tree=C.leaf_tree(f, v0, parts, parents) if fixed_tree else None,
         max_collisions=512,
         max_pairs=4096,
         max_candidates=2048,
