@@ -232,15 +232,17 @@ def _refit_table(reps: int, n_poses: int = 32) -> str:
         model, jsmplx.SMPLXParams(body_pose=q)).vertices))(poses)  # fmt: skip
 
     def levels(sc: jsmplx.SelfCollision):
-        def one(v):
-            tri = v[sc.faces]
-            caps = (sc.max_collisions, None, None, None, C.SMPLX_IGNORED_PART_PAIRS, sc.margin,
-                    sc.node_capacity, sc.max_pairs, sc.max_candidates)  # fmt: skip
-            if sc.tree is not None:
-                return _detect(tri, *caps, None, sc.tree)
-            return _detect(tri, sc.max_collisions, sc.faces, sc.face_parts, sc.part_parents,
-                           *caps[4:], sc.part_bits)  # fmt: skip
-        return jax.jit(jax.vmap(one))(verts)
+        # the detection of sc with its per-level counts: the tree, or the faces and parts
+        kw = dict(ignored_part_pairs=C.SMPLX_IGNORED_PART_PAIRS, margin=sc.margin,
+                  node_capacity=sc.node_capacity, max_pairs=sc.max_pairs,
+                  max_candidates=sc.max_candidates, faces=None, face_parts=None,
+                  part_parents=None)  # fmt: skip
+        if sc.tree is not None:
+            kw["tree"] = sc.tree
+        else:
+            kw.update(faces=sc.faces, face_parts=sc.face_parts, part_parents=sc.part_parents,
+                      part_bits=sc.part_bits)  # fmt: skip
+        return jax.jit(jax.vmap(lambda v: _detect(v[sc.faces], sc.max_collisions, **kw)))(verts)
 
     a, b = levels(rebuilt), levels(refit)
     ok = ~np.asarray(a[2]) & ~np.asarray(b[2])

@@ -284,7 +284,7 @@ def test_the_fits_fixed_tree_finds_the_pairs_of_a_tree_rebuilt_per_pose():
     for i in range(4):
         assert _pairs_set(a[0][i], a[1][i]) == _pairs_set(b[0][i], b[1][i])
         ea, eb = float(pen(verts[i], a[0][i])), float(pen(verts[i], b[0][i]))
-        np.testing.assert_allclose(ea, eb, rtol=1e-5)
+        np.testing.assert_allclose(ea, eb, rtol=3e-7)  # measured 6e-8 / 7e-8 (float32 sums)
         assert (ea > 0) == (int(a[1][i]) > 0)
 
 
@@ -305,6 +305,9 @@ def test_leaf_order_keeps_each_limb_together():
     assert sorted(order) == list(range(len(f)))
     leaf_rank = rank[parts[order]]
     assert np.all(np.diff(leaf_rank) >= 0)  # part-major
+    # within a part: the rest pose's Morton order (the public codes), ties by index
+    codes = np.asarray(C.morton_codes(jnp.asarray(v0[f].mean(1), jnp.float32))).astype(np.int64)
+    np.testing.assert_array_equal(order, np.lexsort((np.arange(len(f)), codes, rank[parts])))
     np.testing.assert_array_equal(np.asarray(tree.corners)[: len(f)], f[order])
     assert np.all(np.asarray(tree.corners)[len(f):] == -1)
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,12 +38,12 @@ _MORTON_BITS = 10  # per axis: 30-bit codes
 _LOOP_CAPACITY = 1024  # levels with buffers up to this size share one loop body
 
 
-def _expand_bits(v: Array) -> Array:
+def _expand_bits(v: Array, xp: Any = jnp) -> Array:
     """Spread the low 10 bits of ``v`` so that two zero bits follow each (Karras 2012, Sec. 3)."""
-    v = (v * jnp.uint32(0x00010001)) & jnp.uint32(0xFF0000FF)
-    v = (v * jnp.uint32(0x00000101)) & jnp.uint32(0x0F00F00F)
-    v = (v * jnp.uint32(0x00000011)) & jnp.uint32(0xC30C30C3)
-    v = (v * jnp.uint32(0x00000005)) & jnp.uint32(0x49249249)
+    v = (v * xp.uint32(0x00010001)) & xp.uint32(0xFF0000FF)
+    v = (v * xp.uint32(0x00000101)) & xp.uint32(0x0F00F00F)
+    v = (v * xp.uint32(0x00000011)) & xp.uint32(0xC30C30C3)
+    v = (v * xp.uint32(0x00000005)) & xp.uint32(0x49249249)
     return v
 
 
@@ -54,13 +54,34 @@ def morton_codes(points: Float[Array, "N 3"]) -> Int[Array, " N"]:
     points, scaled to ``[0, 1023]``, and the bits interleaved (bit k of x, y, z goes to bit
     3k+2, 3k+1, 3k). A flat box axis maps to 0. Returns ``uint32``.
     """
+    return _morton_codes(points, jnp)
+
+
+def _morton_codes(points: Any, xp: Any) -> Any:
+    """:func:`morton_codes` with the array module ``xp`` (jax.numpy traced, numpy on the host)."""
     lo = points.min(0)
     hi = points.max(0)
     ext = hi - lo
-    scale = jnp.where(ext > 0, 1.0 / jnp.where(ext > 0, ext, 1.0), 0.0)
+    scale = xp.where(ext > 0, 1.0 / xp.where(ext > 0, ext, 1.0), 0.0).astype(points.dtype)
     grid = (1 << _MORTON_BITS) - 1
-    q = jnp.clip(jnp.floor((points - lo) * scale * (grid + 1)), 0, grid).astype(jnp.uint32)
-    return (_expand_bits(q[:, 0]) << 2) | (_expand_bits(q[:, 1]) << 1) | _expand_bits(q[:, 2])
+    q = xp.clip(xp.floor((points - lo) * scale * (grid + 1)), 0, grid).astype(xp.uint32)
+    bits = [_expand_bits(q[:, k], xp) for k in range(3)]
+    return (bits[0] << xp.uint32(2)) | (bits[1] << xp.uint32(1)) | bits[2]
+
+
+def _mask_levels(leaf_masks: Any, depth: int) -> list:
+    """Part masks of the implicit tree's levels ``0 … depth`` (root first) from the leaves'
+    masks: a node's are its two children's, or-ed (numpy or jax.numpy arrays)."""
+    levels = [leaf_masks]
+    for lvl in range(depth - 1, -1, -1):
+        kids = levels[-1].reshape(1 << lvl, 2, -1)
+        levels.append(kids[:, 0] | kids[:, 1])
+    return levels[::-1]
+
+
+def _padded(rows: Any, pad: int, fill: Any, xp: Any) -> Any:
+    """``rows`` followed by ``pad`` rows of ``fill`` (the empty leaves of the implicit tree)."""
+    return xp.concatenate([rows, xp.full((pad, *rows.shape[1:]), fill, rows.dtype)])
 
 
 def morton_order(codes: Int[Array, " N"]) -> Int[Array, " N"]:
@@ -146,25 +167,21 @@ def leaf_tree(
     n_faces = faces.shape[0]
     depth = max(0, math.ceil(math.log2(max(n_faces, 1))))
     pad = (1 << depth) - n_faces
-    codes = np.asarray(morton_codes(jnp.asarray(v[faces].mean(1), jnp.float32))).astype(np.int64)
-    if face_parts is None:
-        order = np.lexsort((np.arange(n_faces), codes))
-        masks: tuple[Array, ...] = ()
-    else:
+    # in numpy: eager JAX operations would each compile a program at start-up (1.3 s)
+    codes = _morton_codes(v[faces].mean(1).astype(np.float32), np)
+    keys: tuple[np.ndarray, ...] = (np.arange(n_faces), codes)
+    masks: tuple[np.ndarray, ...] = ()
+    if face_parts is not None:
         if part_parents is None:
             raise ValueError("face_parts needs part_parents")
         parts = np.asarray(face_parts, np.int64)
-        rank = _kinematic_rank(np.asarray(part_parents, np.int64))
-        order = np.lexsort((np.arange(n_faces), codes, rank[parts]))
+        keys += (_kinematic_rank(np.asarray(part_parents, np.int64))[parts],)
+    order = np.lexsort(keys)
+    if face_parts is not None:
         bits = part_pair_bits(np.asarray(part_parents), ignored_part_pairs)
-        level = np.concatenate([bits[parts[order]], np.zeros((pad, bits.shape[1]), np.uint32)])
-        levels = [level]
-        for lvl in range(depth - 1, -1, -1):
-            kids = levels[-1].reshape(1 << lvl, 2, -1)
-            levels.append(kids[:, 0] | kids[:, 1])
-        masks = tuple(jnp.asarray(m) for m in levels[::-1])
-    corners = np.concatenate([faces[order], np.full((pad, 3), -1)]).astype(np.int32)
-    return LeafTree(jnp.asarray(order, jnp.int32), jnp.asarray(corners), masks)
+        masks = tuple(_mask_levels(_padded(bits[parts[order]], pad, 0, np), depth))
+    corners = _padded(faces[order].astype(np.int32), pad, -1, np)
+    return jax.device_put(LeafTree(order.astype(np.int32), corners, masks))
 
 
 def level_capacities(
@@ -263,8 +280,8 @@ def _detect(
     # the reshape-and-reduce of level l + 1.
     half = jnp.asarray(margin / 2, dtype)
     pad = n_leaves - n_faces
-    lo = jnp.concatenate([fold(jnp.minimum, tri_s, 1) - half, jnp.full((pad, 3), jnp.inf, dtype)])
-    hi = jnp.concatenate([fold(jnp.maximum, tri_s, 1) + half, jnp.full((pad, 3), -jnp.inf, dtype)])
+    lo = _padded(fold(jnp.minimum, tri_s, 1) - half, pad, jnp.inf, jnp)
+    hi = _padded(fold(jnp.maximum, tri_s, 1) + half, pad, -jnp.inf, jnp)
     boxes = [jnp.concatenate([lo, hi], -1)]
     for lvl in range(depth - 1, -1, -1):
         kids = boxes[-1].reshape(1 << lvl, 2, 6)
@@ -292,18 +309,14 @@ def _detect(
             bits = _mask_bits(part_pair_mask(part_parents, ignored_part_pairs), jnp)
         n_words = bits.shape[1] // 2
         fp = jnp.asarray(face_parts, jnp.int32)[order]
-        masks = [jnp.concatenate([bits[fp], jnp.zeros((pad, 2 * n_words), jnp.uint32)])]
-        for lvl in range(depth - 1, -1, -1):
-            kids = masks[-1].reshape(1 << lvl, 2, -1)
-            masks.append(kids[:, 0] | kids[:, 1])
-        masks = masks[::-1]
+        masks = _mask_levels(_padded(bits[fp], pad, 0, jnp), depth)
 
     if tree is not None:
         corners = tree.corners
     elif faces is not None:
-        corners = jnp.concatenate([jnp.asarray(faces, jnp.int32)[order], jnp.full((pad, 3), -1)])
+        corners = _padded(jnp.asarray(faces, jnp.int32)[order], pad, -1, jnp)
     else:  # identical corner positions stand for shared vertices
-        corners = jnp.concatenate([tri_s, jnp.full((pad, 3, 3), jnp.nan, dtype)])
+        corners = _padded(tri_s, pad, jnp.nan, jnp)
 
     # Step 3: level-synchronous dual-tree self-traversal over node pairs (a <= b). A pair of
     # level l expands into the 2 x 2 pairs of its children, gathered once per parent.

@@ -18,8 +18,8 @@ def fold(op: Callable[[Array, Array], Array], x: Array, axis: int) -> Array:
     The same values as the reduction for ``min``, ``max``, ``&`` and ``|``; for ``+`` the sum
     in index order. Written as elementwise operations, XLA:CPU fuses them into their
     neighbours' loops, where a reduction over an axis of 2 or 3 runs as a kernel of its own at
-    several times the cost (``benchmarks/RESULTS.md``, "Detection without its small
-    reductions").
+    several times the cost (``benchmarks/RESULTS.md``, "A fixed leaf order for the collision
+    tree": about 10 % of a detection).
     """
     axis = axis % x.ndim
     parts = [jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
