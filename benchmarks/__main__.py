@@ -37,7 +37,7 @@ SKIP = {
 #: unless ``--all``, which keeps the quick run to the speed benchmarks of the suite.
 ACCURACY = {
     "synthetic", "evaluation", "sweep", "budget", "formats", "real_photos", "hypotheses", "gender",
-    "sequence",
+    "sequence", "correctives",
 }
 #: End-to-end and accelerator runs (whole `jsmplx fit` commands; a GPU-sized benchmark): left
 #: out of ``--quick`` unless ``--all`` or ``--only``, like the accuracy experiments.

@@ -133,6 +133,19 @@ class FitOptions:
       refit its boxes; ``False``: they sort the faces by Morton code at every detection (the
       baseline of ``benchmarks/RESULTS.md``, "A fixed leaf order for the collision tree").
       The same pairs, in another order, so the results differ by round-off.
+    - ``frozen_correctives``: within a detection block of a collision stage, the colliding
+      triangles are posed with their vertices' pose correctives ``P·f(θ₀)`` (SMPL-X step 4)
+      of the block's start, the pose the pairs were detected on, held fixed: only the shape
+      blend and the skinning follow the iterate, and the collision term's gradient has no
+      corrective part. This spares the ``486 × 3M`` corrective product and its transpose
+      (``M = max_vertices``) in every evaluation of the term; the data term and the priors
+      are unchanged, and every detection (like the final mesh) uses the exact full mesh. The
+      same approximation in kind as reusing a block's pairs between detections. ``False``:
+      the correctives follow the iterate at every evaluation, as the full-mesh term does (the
+      baseline of ``benchmarks/RESULTS.md``, "Collision stages: pose correctives frozen per
+      detection block", which also bounds the difference on a body with correctives). For
+      a body without pose correctives (the embedded procedural body) the fits are the same
+      bit for bit.
     """
 
     max_iters: int = 200
@@ -156,6 +169,7 @@ class FitOptions:
     pipeline_stages: bool = True
     decoder_weights: bool = True
     collision_tree: bool = True
+    frozen_correctives: bool = True
 
     def __post_init__(self) -> None:
         if self.precondition is not None and self.precondition < 0:
@@ -628,8 +642,13 @@ def _stage_range(
 
         def detect(v):
             params, _ = body_params(problem, v)
-            pairs, _, overflow = coll.detect(forward(problem.model, params).vertices)
-            pm = pair_mesh(problem.model, pairs, coll.max_vertices)
+            out = forward(problem.model, params)
+            pairs, _, overflow = coll.detect(out.vertices)
+            feature = None
+            if opts.frozen_correctives:  # the pair vertices' pose correctives at the block start
+                rots = rodrigues(out.full_pose.reshape(-1, 3))
+                feature = (rots[1:] - jnp.eye(3, dtype=rots.dtype)).reshape(-1)
+            pm = pair_mesh(problem.model, pairs, coll.max_vertices, feature)
             return pm, overflow | pm.overflow
 
         def block(v, mem):

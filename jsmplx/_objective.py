@@ -389,11 +389,20 @@ class PairMesh(eqx.Module):
     overflow: Array
 
 
-def pair_mesh(model: SMPLXModel, pairs: Int[Array, "K 2"], max_vertices: int) -> PairMesh:
+def pair_mesh(
+    model: SMPLXModel,
+    pairs: Int[Array, "K 2"],
+    max_vertices: int,
+    feature: Float[Array, " P"] | None = None,
+) -> PairMesh:
     """Gather the per-vertex arrays of the corners of the face ``pairs`` (traceable).
 
     The distinct corner vertices are found by a sort (ranks of first occurrences); pairs whose
-    corners do not fit in ``max_vertices`` are dropped and ``overflow`` is set.
+    corners do not fit in ``max_vertices`` are dropped and ``overflow`` is set. ``feature``:
+    the pose feature ``f(θ₀)`` (REFERENCE §3 step 4) of the pose to freeze the correctives
+    at: the subset's template then carries ``P·f(θ₀)`` and has no ``posedirs``, so posing it
+    at any θ skins ``T + B_S(β) + P·f(θ₀)`` (``FitOptions.frozen_correctives``; no gradient
+    flows to ``feature``). ``None``: the correctives of the pose it is posed at.
     """
     k = pairs.shape[0]
     live = jnp.all(pairs >= 0, -1)
@@ -413,8 +422,12 @@ def pair_mesh(model: SMPLXModel, pairs: Int[Array, "K 2"], max_vertices: int) ->
     tri = jnp.concatenate([local[:, 0], local[:, 1]], axis=0)
     ar = jnp.arange(k, dtype=pairs.dtype)
     lp = jnp.where(ok[:, None], jnp.stack([ar, ar + k], -1), -1)
+    sub = gather_vertices(model, jnp.maximum(uniq, 0))
+    if feature is not None:
+        corr = (jax.lax.stop_gradient(feature) @ sub.posedirs).reshape(-1, 3)
+        sub = VertexSubset(sub.v_template + corr, sub.shapedirs, None, sub.lbs_weights)
     return PairMesh(
-        vertices=gather_vertices(model, jnp.maximum(uniq, 0)),
+        vertices=sub,
         triangles=tri,
         pairs=lp,
         overflow=jnp.any(live & ~fits),

@@ -45,7 +45,7 @@ class VertexSubset(eqx.Module):
 
     v_template: Float[Array, "M 3"]
     shapedirs: Float[Array, "M 3 S"]
-    posedirs: Float[Array, "P M3"]
+    posedirs: Float[Array, "P M3"] | None  # None: correctives already in v_template
     lbs_weights: Float[Array, "M J"]
 
 
@@ -148,7 +148,9 @@ def pose_state(jm: JointsModel, params: SMPLXParams) -> PoseState:
 def pose_subset(state: PoseState, sub: VertexSubset) -> Float[Array, "M 3"]:
     """Steps 2, 4 (correctives), 5 (skinning) and 8 for the subset's vertices only."""
     v_shaped = sub.v_template + jnp.einsum("vks,s->vk", sub.shapedirs, state.coeffs)
-    v_posed = v_shaped + (state.feature @ sub.posedirs).reshape(-1, 3)
+    v_posed = v_shaped
+    if sub.posedirs is not None:
+        v_posed = v_shaped + (state.feature @ sub.posedirs).reshape(-1, 3)
     return skin(sub.lbs_weights, state.transforms, v_posed) + state.transl
 
 

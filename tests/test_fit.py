@@ -307,12 +307,65 @@ def test_pair_mesh_penalty_equals_full_mesh_penalty(model):
     assert bool(small.overflow)
 
 
-def test_collision_tree_option_reaches_the_fit(model, batch):
-    """``FitOptions.collision_tree`` (default on) keeps the set-up's fixed leaf order in the
-    compiled fit, whose detections then sort nothing; off, each detection sorts its faces by
-    Morton code (two radix passes). The pairs are the same either way (tests/test_collision.py
-    checks them against the all-pairs oracle); the soup of this model overflows every buffer,
-    so its fits are not compared here."""
+def test_frozen_correctives_pose_the_pairs_as_a_body_with_fixed_correctives(model):
+    """``pair_mesh(..., feature=f(θ₀))`` poses the pair vertices of the block with the pose
+    correctives of θ₀ held fixed. Oracle: the full forward pass of a copy of the model whose
+    template carries those correctives and whose ``posedirs`` are zero (rest joints from the
+    original template, as SMPL regresses them before the correctives). Values at θ₁ and the
+    gradient with respect to the pose; at θ₀ itself the live pair mesh (``feature=None``)."""
+    import equinox as eqx
+
+    from jsmplx._fit import self_collision
+    from jsmplx._objective import pair_mesh
+    from jsmplx._subset import pose_state, pose_subset
+
+    coll = self_collision(model, max_collisions=64, max_vertices=384)
+    jm = joints_model(model)
+    rng = np.random.default_rng(8)
+    p0 = jsmplx.SMPLXParams(body_pose=jnp.asarray(rng.normal(size=63) * 0.3))
+    pose1 = jnp.asarray(rng.normal(size=63) * 0.3)
+    betas = jnp.asarray(rng.normal(size=10))
+    pairs, count, _ = coll.detect(jsmplx.forward(model, p0).vertices)
+    assert int(count) > 0
+    s0 = pose_state(jm, p0)
+    assert float(jnp.abs(s0.feature @ model.posedirs_cm).max()) > 1e-3  # correctives to freeze
+    frozen = pair_mesh(model, pairs, coll.max_vertices, s0.feature)
+    live = pair_mesh(model, pairs, coll.max_vertices)
+    assert frozen.vertices.posedirs is None
+    np.testing.assert_array_equal(frozen.triangles, live.triangles)
+    np.testing.assert_allclose(pose_subset(s0, frozen.vertices), pose_subset(s0, live.vertices),
+                               atol=1e-12)  # fmt: skip
+
+    nv, npd = model.num_vertices, model.posedirs_cm.shape[0]
+    corr = (s0.feature @ model.posedirs_cm).reshape(3, nv)
+    blend = model.blend_cm.at[-npd:].set(0.0)
+    fields = lambda m: (m.v_template, m.v_template_cm, m.blend_cm)  # noqa: E731
+    oracle = eqx.tree_at(fields, model, (model.v_template + corr.T, model.v_template_cm + corr,
+                                         blend))  # fmt: skip
+    ok = frozen.pairs[:, 0] >= 0  # triangle i and i + K are pair i's (pair_mesh's layout)
+    assert int(jnp.sum(ok)) > 0
+    keep = jnp.concatenate([ok, ok])[:, None, None]
+    w = jnp.asarray(rng.normal(size=(frozen.triangles.shape[0], 3, 3)))
+
+    def got(pose):
+        st = pose_state(jm, jsmplx.SMPLXParams(betas=betas, body_pose=pose))
+        return jnp.sum(jnp.where(keep, w * pose_subset(st, frozen.vertices)[frozen.triangles], 0))
+
+    def want(pose):
+        verts = jsmplx.forward(oracle, jsmplx.SMPLXParams(betas=betas, body_pose=pose)).vertices
+        faces = model.faces[jnp.maximum(jnp.concatenate([pairs[:, 0], pairs[:, 1]]), 0)]
+        return jnp.sum(jnp.where(keep, w * verts[faces], 0))
+
+    np.testing.assert_allclose(got(pose1), want(pose1), rtol=1e-10)
+    np.testing.assert_allclose(jax.grad(got)(pose1), jax.grad(want)(pose1), rtol=1e-9, atol=1e-10)
+    # the live pair mesh at θ₁ differs: the correctives of θ₁ are not those of θ₀
+    st1 = pose_state(jm, jsmplx.SMPLXParams(betas=betas, body_pose=pose1))
+    moved = pose_subset(st1, live.vertices) - pose_subset(st1, frozen.vertices)
+    assert float(jnp.abs(jnp.where(keep, moved[frozen.triangles], 0)).max()) > 1e-3
+
+
+def _collision_rows(model, batch):
+    """A collision problem on the 3 rows of ``batch`` (float64) and options with collision."""
     from jsmplx._fit import self_collision
 
     coll = self_collision(model, max_collisions=64, max_vertices=384)
@@ -321,6 +374,16 @@ def test_collision_tree_option_reaches_the_fit(model, batch):
     data, _ = prepare_frames(batch, np.tile([1000.0, 800.0], (3, 1)), dtype=np.float64)
     orient = jnp.asarray(np.tile(initial_orientations(False), (3, 1)), jnp.float64)
     on = dataclasses.replace(OPTS, use_collision=True).for_schedule(sched)
+    return problem, sched, data, orient, on
+
+
+def test_collision_tree_option_reaches_the_fit(model, batch):
+    """``FitOptions.collision_tree`` (default on) keeps the set-up's fixed leaf order in the
+    compiled fit, whose detections then sort nothing; off, each detection sorts its faces by
+    Morton code (two radix passes). The pairs are the same either way (tests/test_collision.py
+    checks them against the all-pairs oracle); the soup of this model overflows every buffer,
+    so its fits are not compared here."""
+    problem, sched, data, orient, on = _collision_rows(model, batch)
     assert on.collision_tree and FitOptions().collision_tree
     off = dataclasses.replace(on, collision_tree=False)
     sorts = lambda o: str(jax.make_jaxpr(  # noqa: E731
@@ -329,6 +392,34 @@ def test_collision_tree_option_reaches_the_fit(model, batch):
     # without the tree each detection sorts twice (two radix passes); the one sort left with
     # the tree is pair_mesh's (the distinct corner vertices of the pairs)
     assert sorts(on) == 1 and sorts(off) == 1 + 2 * 2
+
+
+def test_frozen_correctives_option_reaches_the_fit(model, batch):
+    """``FitOptions.frozen_correctives`` (default on): the collision stages' objective has no
+    product with the pair vertices' ``(P, 3M)`` pose correctives; only the detection block's
+    start forms them, once. Off, the objective's value and its gradient each read them."""
+    from jax.extend import core as jex_core
+
+    problem, sched, data, orient, on = _collision_rows(model, batch)
+    assert on.frozen_correctives and FitOptions().frozen_correctives
+    off = dataclasses.replace(on, frozen_correctives=False)
+    shape = (model.posedirs_cm.shape[0], 3 * 384)
+
+    def products(o):
+        jaxpr = jax.make_jaxpr(lambda dd: fit_rows(problem, sched, dd, orient, o).loss)(data)
+        n = 0
+        stack = [jaxpr.jaxpr]
+        while stack:
+            j = stack.pop()
+            for eqn in getattr(j, "jaxpr", j).eqns:
+                if eqn.primitive.name == "dot_general" and any(
+                    tuple(getattr(x.aval, "shape", ()))[-2:] == shape for x in eqn.invars
+                ):
+                    n += 1
+                stack.extend(jex_core.jaxprs_in_params(eqn.params))
+        return n
+
+    assert (products(on), products(off)) == (1, 2)
 
 
 def test_camera_objective_rigid_root_equals_full_forward(model):
