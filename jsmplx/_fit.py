@@ -146,6 +146,12 @@ class FitOptions:
       detection block", which also bounds the difference on a body with correctives). For
       a body without pose correctives (the embedded procedural body) the fits are the same
       bit for bit.
+    - ``skip_empty_pairs``: a detection block in which no row of the person (the kept
+      hypotheses) has a live pair skips the pair mesh's posing and penalty
+      (:func:`jsmplx._objective.when_any`: the same value and gradient, 0) instead of
+      evaluating its masked slots; ``False``: the slots are always evaluated (the baseline of
+      ``benchmarks/RESULTS.md``, "Collision blocks without pairs skipped"). The penalty is then
+      evaluated inside a loop of its own, so the fits move by round-off.
     """
 
     max_iters: int = 200
@@ -170,6 +176,7 @@ class FitOptions:
     decoder_weights: bool = True
     collision_tree: bool = True
     frozen_correctives: bool = True
+    skip_empty_pairs: bool = True
 
     def __post_init__(self) -> None:
         if self.precondition is not None and self.precondition < 0:
@@ -648,7 +655,8 @@ def _stage_range(
             if opts.frozen_correctives:  # the pair vertices' pose correctives at the block start
                 rots = rodrigues(out.full_pose.reshape(-1, 3))
                 feature = (rots[1:] - jnp.eye(3, dtype=rots.dtype)).reshape(-1)
-            pm = pair_mesh(problem.model, pairs, coll.max_vertices, feature)
+            pm = pair_mesh(problem.model, pairs, coll.max_vertices, feature,
+                           opts.skip_empty_pairs)  # fmt: skip
             return pm, overflow | pm.overflow
 
         def block(v, mem):

@@ -10,7 +10,8 @@ over weights is a ``vmap``.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import functools
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import equinox as eqx
@@ -387,6 +388,7 @@ class PairMesh(eqx.Module):
     triangles: Int[Array, "K2 3"]
     pairs: Int[Array, "K 2"]
     overflow: Array
+    skip_empty: bool = eqx.field(static=True, default=False)
 
 
 def pair_mesh(
@@ -394,6 +396,7 @@ def pair_mesh(
     pairs: Int[Array, "K 2"],
     max_vertices: int,
     feature: Float[Array, " P"] | None = None,
+    skip_empty: bool = False,
 ) -> PairMesh:
     """Gather the per-vertex arrays of the corners of the face ``pairs`` (traceable).
 
@@ -403,6 +406,9 @@ def pair_mesh(
     at: the subset's template then carries ``P·f(θ₀)`` and has no ``posedirs``, so posing it
     at any θ skins ``T + B_S(β) + P·f(θ₀)`` (``FitOptions.frozen_correctives``; no gradient
     flows to ``feature``). ``None``: the correctives of the pose it is posed at.
+    ``skip_empty``: :func:`objective` evaluates its penalty with
+    :func:`jsmplx.collision.penalty_when_live` (the same value and gradient, skipped when no
+    pair of the batch's rows is live) instead of masking every slot.
     """
     k = pairs.shape[0]
     live = jnp.all(pairs >= 0, -1)
@@ -431,7 +437,64 @@ def pair_mesh(
         triangles=tri,
         pairs=lp,
         overflow=jnp.any(live & ~fits),
+        skip_empty=skip_empty,
     )
+
+
+def _value_and_grad_if(fn: Callable[[Any, Any], Array], live: Array, x: Any, consts: Any,
+                       gradient: bool) -> tuple[Array, Any]:  # fmt: skip
+    """``fn(x, consts)`` and (``gradient``) its gradient in ``x``, in a ``while_loop`` of at
+    most one step that runs only when ``live``: zeros otherwise. Under ``vmap`` the step runs
+    when ``live`` holds for some row, else not at all. ``x`` rides in the loop's carry and the
+    step replaces it by zeros: were it a constant of the loop, or passed on unchanged, the
+    whole step would be loop-invariant, and XLA hoists invariant code out of a loop (it would
+    then run even when the loop does not)."""
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, x)
+    dtype = jax.tree_util.tree_leaves(x)[0].dtype
+
+    def step(c: tuple) -> tuple:
+        xc = c[3]
+        if gradient:
+            value, grad = jax.value_and_grad(fn)(xc, consts)
+        else:
+            value, grad = fn(xc, consts), c[2]
+        return jnp.ones((), bool), value.astype(dtype), grad, zeros
+
+    init = (~live, jnp.zeros((), dtype), zeros, x)
+    _, value, grad, _ = jax.lax.while_loop(lambda c: ~c[0], step, init)
+    return value, grad
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _when_any(fn: Callable[[Any, Any], Array], live: Array, x: Any, consts: Any) -> Array:
+    return _value_and_grad_if(fn, live, x, consts, False)[0]
+
+
+@_when_any.defjvp
+def _when_any_jvp(fn: Callable[[Any, Any], Array], primals: tuple,
+                  tangents: tuple) -> tuple[Array, Array]:  # fmt: skip
+    live, x, consts = primals
+    value, grad = _value_and_grad_if(fn, live, x, consts, True)
+    dots = jax.tree_util.tree_map(lambda g, t: jnp.sum(g * t), grad, tangents[1])
+    return value, sum(jax.tree_util.tree_leaves(dots))
+
+
+def when_any(live: Array, fn: Callable[[Any, Any], Array], x: Any, consts: Any = None) -> Array:
+    """``fn(x, consts)`` (a scalar that is 0 unless ``live``) computed only when ``live``: the
+    same value and first derivatives in ``x``, 0 at no cost when not ``live``, and under
+    ``vmap`` skipped when ``live`` holds for no row. ``consts`` (arrays the value depends on
+    but that are not differentiated: their tangents are ignored) and ``live`` are arguments,
+    not closed over, so that the function can be traced inside other transformations. The
+    collision stages use it for the penalty of a detection block (:attr:`PairMesh.skip_empty`):
+    ``live`` when a pair is. Differentiable once in forward and reverse mode (the gradient is
+    formed with the value; no second derivative)."""
+    return _when_any(fn, live, x, consts)
+
+
+def _pair_penalty(state: Any, pm: PairMesh, sigma: float, penalize_outside: bool) -> Array:
+    """E_C (eq. (1)) of the pair mesh ``pm`` posed by ``state``."""
+    tris = pose_subset(state, pm.vertices)[pm.triangles]
+    return _penalty(tris, pm.pairs, sigma, penalize_outside)
 
 
 def objective(
@@ -460,8 +523,12 @@ def objective(
         if pairs is None:
             e_c = coll.penalty(forward(problem.model, params).vertices)
         else:
-            tris = pose_subset(state, pairs.vertices)[pairs.triangles]
-            e_c = _penalty(tris, pairs.pairs, coll.sigma, coll.penalize_outside)
+            pen = functools.partial(_pair_penalty, sigma=coll.sigma,
+                                    penalize_outside=coll.penalize_outside)  # fmt: skip
+            if pairs.skip_empty:
+                e_c = when_any(jnp.any(pairs.pairs[:, 0] >= 0), pen, state, pairs)
+            else:
+                e_c = pen(state, pairs)
         terms["collision"] = w.collision * e_c
     terms["data"] = data_term(problem, joints, data, w)
     total = sum(terms.values())

@@ -364,6 +364,69 @@ def test_frozen_correctives_pose_the_pairs_as_a_body_with_fixed_correctives(mode
     assert float(jnp.abs(jnp.where(keep, moved[frozen.triangles], 0)).max()) > 1e-3
 
 
+def test_skip_empty_pairs_keeps_the_objective(model, batch):
+    """``PairMesh.skip_empty`` (``FitOptions.skip_empty_pairs``, default on): the collision
+    stage's objective has the same value and first derivatives (reverse and forward mode,
+    under ``vmap`` with a colliding and a collision-free row) as the masked penalty, with
+    live pairs and with none."""
+    from jsmplx._fit import _zeros_variables, self_collision
+    from jsmplx._objective import body_params, pair_mesh
+
+    assert FitOptions().skip_empty_pairs
+    coll = self_collision(model, max_collisions=64, max_vertices=384)
+    problem = make_problem(model, BodyPrior(kind="l2"), collision=coll)
+    rng = np.random.default_rng(5)
+    v = _zeros_variables(problem, jnp.float64)
+    v = dataclasses.replace(v, body=jnp.asarray(rng.normal(size=v.body.shape) * 0.3))
+    pairs, count, _ = coll.detect(jsmplx.forward(model, body_params(problem, v)[0]).vertices)
+    assert int(count) > 0
+    meshes = [pair_mesh(model, p, 384) for p in (pairs, jnp.full_like(pairs, -1))]
+    data, _ = prepare_frames(batch[:1], np.array([[1000.0, 800.0]]), dtype=np.float64)
+    d = jax.tree_util.tree_map(lambda x: x[0], data)
+    w = stage(default_schedule(jnp.float64), 3)
+    f = lambda vv, pm: objective(vv, d, w, problem, True, pm)[0]  # noqa: E731
+    skip = lambda pm: dataclasses.replace(pm, skip_empty=True)  # noqa: E731
+
+    def close(a, b):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * float(jnp.abs(y).max()))
+
+    for pm in meshes:
+        close(jax.value_and_grad(f)(v, skip(pm)), jax.value_and_grad(f)(v, pm))
+        t = jax.tree_util.tree_map(jnp.ones_like, v)
+        close(jax.jvp(lambda q, pm=pm: f(q, skip(pm)), (v,), (t,)),
+              jax.jvp(lambda q, pm=pm: f(q, pm), (v,), (t,)))  # fmt: skip
+    stack = lambda *xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    vs, pms = stack(v, v), stack(*meshes)
+    close(jax.vmap(jax.value_and_grad(f))(vs, skip(pms)), jax.vmap(jax.value_and_grad(f))(vs, pms))
+
+
+def test_when_any_runs_only_for_live_rows():
+    """``when_any`` evaluates its function only when some row is live (counted by a host
+    callback inside it), and then gives the plain function's value and gradient."""
+    from jsmplx._objective import when_any
+
+    calls = []
+
+    def fn(x, consts):
+        jax.debug.callback(lambda: calls.append(1))
+        return jnp.sum(jnp.sin(x) ** 2)
+
+    def f(live, x):
+        return jax.vmap(jax.value_and_grad(lambda q, a: when_any(a, fn, q)))(x, live)
+
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 5)))
+    value, grad = jax.jit(f)(jnp.array([False, False]), x)
+    jax.block_until_ready(grad)
+    assert calls == [] and not np.any(np.asarray(value)) and not np.any(np.asarray(grad))
+    value, grad = jax.jit(f)(jnp.array([True, False]), x)
+    jax.block_until_ready(grad)
+    assert len(calls) >= 1
+    want = jax.value_and_grad(lambda q: jnp.sum(jnp.sin(q) ** 2))(x[0])
+    np.testing.assert_allclose(value, [want[0], 0.0], rtol=1e-14)
+    np.testing.assert_allclose(grad, np.stack([want[1], np.zeros(5)]), rtol=1e-14)
+
+
 def _collision_rows(model, batch):
     """A collision problem on the 3 rows of ``batch`` (float64) and options with collision."""
     from jsmplx._fit import self_collision
