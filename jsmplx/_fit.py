@@ -52,6 +52,7 @@ from ._objective import (
 )
 from ._rotations import matrix_to_axis_angle, rodrigues
 from ._solver import DEFAULT_METHOD, LBFGSMemory, SolveStats, _ravel, minimize, minimize_stages
+from ._subset import pose_feature
 
 __all__ = [
     "FitOptions",
@@ -653,8 +654,7 @@ def _stage_range(
             pairs, _, overflow = coll.detect(out.vertices)
             feature = None
             if opts.frozen_correctives:  # the pair vertices' pose correctives at the block start
-                rots = rodrigues(out.full_pose.reshape(-1, 3))
-                feature = (rots[1:] - jnp.eye(3, dtype=rots.dtype)).reshape(-1)
+                feature = pose_feature(rodrigues(out.full_pose.reshape(-1, 3)))
             pm = pair_mesh(problem.model, pairs, coll.max_vertices, feature,
                            opts.skip_empty_pairs)  # fmt: skip
             return pm, overflow | pm.overflow

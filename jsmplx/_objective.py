@@ -406,9 +406,9 @@ def pair_mesh(
     at: the subset's template then carries ``P·f(θ₀)`` and has no ``posedirs``, so posing it
     at any θ skins ``T + B_S(β) + P·f(θ₀)`` (``FitOptions.frozen_correctives``; no gradient
     flows to ``feature``). ``None``: the correctives of the pose it is posed at.
-    ``skip_empty``: :func:`objective` evaluates its penalty with
-    :func:`jsmplx.collision.penalty_when_live` (the same value and gradient, skipped when no
-    pair of the batch's rows is live) instead of masking every slot.
+    ``skip_empty``: :func:`objective` evaluates the pair mesh's posing and penalty through
+    :func:`when_any` (the same value and gradient, skipped when no pair of the batch's rows is
+    live) instead of masking every slot.
     """
     k = pairs.shape[0]
     live = jnp.all(pairs >= 0, -1)

@@ -127,6 +127,12 @@ class PoseState(eqx.Module):
     transl: Float[Array, " 3"]
 
 
+def pose_feature(rots: Float[Array, "J 3 3"]) -> Float[Array, " F"]:
+    """The pose feature of the correctives (step 4): ``R_j − I`` of every joint but the root,
+    flattened."""
+    return (rots[1:] - jnp.eye(3, dtype=rots.dtype)).reshape(-1)
+
+
 def pose_state(jm: JointsModel, params: SMPLXParams) -> PoseState:
     """Steps 1 and 3–5 of the forward pass without the mesh: rest joints from the precomputed
     linear map ``J_reg·(T + S·c)``, rotations, pose feature and the kinematic chain."""
@@ -139,7 +145,7 @@ def pose_state(jm: JointsModel, params: SMPLXParams) -> PoseState:
     c = jnp.concatenate(coeffs)
     rest_joints = jm.j_template + jnp.einsum("jks,s->jk", jm.j_shapedirs, c)
     rots = rodrigues(pose.reshape(-1, 3))
-    feature = (rots[1:] - jnp.eye(3, dtype=dt)).reshape(-1)
+    feature = pose_feature(rots)
     joints, transforms = rigid_transforms(rots, rest_joints, model.parents)
     transl = _field(params.transl, 3, dt, "transl")
     return PoseState(pose, c, feature, joints, transforms, transl)
