@@ -185,10 +185,11 @@ def test_face_free_problem_is_the_same_objective_where_the_face_weighs_zero(mode
         leye_pose=jnp.zeros(3), reye_pose=jnp.zeros(3),
         left_hand_pose=jnp.asarray(rng.normal(size=6)),
         right_hand_pose=jnp.asarray(rng.normal(size=6)))  # fmt: skip
+    # compiled once per problem (the stage weights are an argument)
+    f = jax.jit(jax.value_and_grad(lambda v, pr, w: objective(v, d, w, pr)[0]))
     for i in range(5):
         w = stage(sched, i)
-        f = lambda v, pr, w=w: objective(v, d, w, pr)[0]  # noqa: E731
-        (a, ga), (b, gb) = (jax.value_and_grad(f)(v, pr) for pr in (problem, free))
+        (a, ga), (b, gb) = (f(v, pr, w) for pr in (problem, free))
         flat = lambda g: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)])  # noqa: E731
         ga, gb = flat(ga), flat(gb)
         if i < opts.face_free_stages:
@@ -391,14 +392,17 @@ def test_skip_empty_pairs_keeps_the_objective(model, batch):
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
             np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * float(jnp.abs(y).max()))
 
+    # compiled once per form (the mesh is an argument; skip_empty is a static field)
+    vag = jax.jit(jax.value_and_grad(f))
+    jvp = jax.jit(lambda q, t, pm: jax.jvp(lambda x: f(x, pm), (q,), (t,)))
+    t = jax.tree_util.tree_map(jnp.ones_like, v)
     for pm in meshes:
-        close(jax.value_and_grad(f)(v, skip(pm)), jax.value_and_grad(f)(v, pm))
-        t = jax.tree_util.tree_map(jnp.ones_like, v)
-        close(jax.jvp(lambda q, pm=pm: f(q, skip(pm)), (v,), (t,)),
-              jax.jvp(lambda q, pm=pm: f(q, pm), (v,), (t,)))  # fmt: skip
+        close(vag(v, skip(pm)), vag(v, pm))
+        close(jvp(v, t, skip(pm)), jvp(v, t, pm))
     stack = lambda *xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     vs, pms = stack(v, v), stack(*meshes)
-    close(jax.vmap(jax.value_and_grad(f))(vs, skip(pms)), jax.vmap(jax.value_and_grad(f))(vs, pms))
+    batched = jax.jit(jax.vmap(jax.value_and_grad(f)))
+    close(batched(vs, skip(pms)), batched(vs, pms))
 
 
 def test_when_any_runs_only_for_live_rows():

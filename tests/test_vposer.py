@@ -257,20 +257,21 @@ def test_decoder_weights_give_the_same_function(version) -> None:
     rng = np.random.default_rng(0)
     dz = jnp.asarray(rng.normal(size=z.shape))
     eps = 1e-5
-    fd_z = (loss(p, z + eps * dz, True) - loss(p, z - eps * dz, True)) / (2 * eps)
+    jloss = jax.jit(loss, static_argnums=2)  # compiled once per layout, not run op by op
+    fd_z = (jloss(p, z + eps * dz, True) - jloss(p, z - eps * dz, True)) / (2 * eps)
     # agreement is bounded by the differences' round-off, about 1e-16 · |loss| / h: 1e-10 to
     # 3e-9 of the derivatives here
     np.testing.assert_allclose(float(jnp.vdot(g_dual[1], dz)), float(fd_z), rtol=1e-8)
     dec = lambda q: (q.dec_fc1.weight, q.dec_fc2.weight, q.dec_out.weight, q.dec_out.bias)  # noqa: E731
     dp = tuple(jnp.asarray(rng.normal(size=x.shape)) for x in dec(p))
     shift = lambda s: eqx.tree_at(dec, p, tuple(x + s * d for x, d in zip(dec(p), dp, strict=True)))  # noqa: E731
-    central = lambda h: (loss(shift(h), z, True) - loss(shift(-h), z, True)) / (2 * h)  # noqa: E731
+    central = lambda h: (jloss(shift(h), z, True) - jloss(shift(-h), z, True)) / (2 * h)  # noqa: E731
     fd_p = (4 * central(1e-6) - central(2e-6)) / 3
     g_p = sum(float(jnp.vdot(a, d)) for a, d in zip(dec(g_dual[0]), dp, strict=True))
     np.testing.assert_allclose(g_p, float(fd_p), rtol=1e-8)
     # forward mode through the custom derivative (Hessian in z of one row)
-    h_plain = jax.hessian(lambda zz: loss(p, zz, False))(z[:1])
-    h_dual = jax.hessian(lambda zz: loss(p, zz, True))(z[:1])
+    h_plain = jax.jit(jax.hessian(lambda zz: loss(p, zz, False)))(z[:1])
+    h_dual = jax.jit(jax.hessian(lambda zz: loss(p, zz, True)))(z[:1])
     np.testing.assert_allclose(h_dual, h_plain, rtol=1e-9, atol=1e-12 * np.abs(h_plain).max())
 
 
