@@ -52,6 +52,7 @@ __all__ = [
     "write_png",
     "write_mesh",
     "obj_bytes",
+    "ply_bytes",
     "mesh_vertices",
     "person_paths",
     "read_done_marker",
@@ -170,11 +171,13 @@ def write_json(path: str | pathlib.Path, obj: Any, indent: int = 2) -> None:
 
 
 def write_png(path: str | pathlib.Path, image: np.ndarray) -> None:
-    """Atomically write an ``(H, W, 3)`` or ``(H, W)`` uint8 array as PNG."""
+    """Atomically write an ``(H, W, 3)`` or ``(H, W)`` uint8 array as PNG (zlib level 1: an
+    overlay on an 856 × 618 photo encodes in 46 ms against 67 ms at level 3 and 185 ms at 6,
+    for a file 3 % larger; a side view's plain background compresses the same at any level)."""
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(image, np.uint8)).save(buf, format="PNG", compress_level=3)
+    Image.fromarray(np.ascontiguousarray(image, np.uint8)).save(buf, format="PNG", compress_level=1)
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -197,13 +200,37 @@ def obj_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
     return head + body + _obj_faces(f.tobytes(), len(f))
 
 
+def ply_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    """A binary little-endian PLY of a triangle mesh, what :func:`write_mesh` writes for
+    ``.ply``: ``float`` x, y, z per vertex (float32) and per face a ``uchar`` count (3) and
+    three ``int`` indices (int32, 0-based), in the given order. The same header and body as
+    trimesh's binary PLY export but for its comment line; written here so that a run does not
+    import trimesh (about 0.5 s) to save its meshes."""
+    v = np.ascontiguousarray(np.asarray(vertices, np.float64).reshape(-1, 3), "<f4")
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    if f.size and (f.min() < 0 or f.max() >= 2**31):
+        raise ValueError("ply_bytes: face indices must lie in [0, 2^31)")
+    body = np.empty(len(f), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+    body["n"] = 3
+    body["idx"] = f
+    head = (
+        "ply\nformat binary_little_endian 1.0\ncomment jsmplx\n"
+        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    return head.encode("ascii") + v.tobytes() + body.tobytes()
+
+
 def write_mesh(path: str | pathlib.Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     """Atomically write a triangle mesh; the format follows the suffix (``.obj`` by
-    :func:`obj_bytes`, ``.ply`` and others by trimesh). Vertex order and faces are kept
-    (``process=False``)."""
+    :func:`obj_bytes`, ``.ply`` by :func:`ply_bytes`, others by trimesh). Vertex order and
+    faces are kept (``process=False``)."""
     p = pathlib.Path(path)
     if p.suffix.lower() == ".obj":
         atomic_write_bytes(p, obj_bytes(vertices, faces))
+        return
+    if p.suffix.lower() == ".ply":
+        atomic_write_bytes(p, ply_bytes(vertices, faces))
         return
     import trimesh
 

@@ -606,6 +606,31 @@ def test_config_file_errors(tmp_path: pathlib.Path) -> None:
         load_config(tmp_path / "bad.yaml")
 
 
+def test_ply_writer_matches_trimesh_export(tmp_path: pathlib.Path) -> None:
+    """The PLY bytes equal trimesh's binary PLY export of the same mesh once the comment lines
+    are removed (header and body), and read back to the same float32 vertices and faces."""
+    import trimesh
+
+    rng = np.random.default_rng(4)
+    v = rng.normal(size=(57, 3)) * [1.0, 1e-3, 100.0]
+    f = np.concatenate([rng.permutation(57), rng.integers(0, 57, size=63)]).reshape(40, 3)
+
+    def without_comments(data: bytes) -> bytes:
+        head, body = data.split(b"end_header\n", 1)
+        lines = [ln for ln in head.split(b"\n") if not ln.startswith(b"comment")]
+        return b"\n".join(lines) + b"end_header\n" + body
+
+    ours = _write.ply_bytes(v, f)
+    theirs = trimesh.Trimesh(v, f, process=False).export(file_type="ply")
+    assert b"comment jsmplx" in ours and without_comments(ours) == without_comments(theirs)
+    _write.write_mesh(tmp_path / "m.ply", v, f)
+    back = trimesh.load(tmp_path / "m.ply", process=False)
+    np.testing.assert_array_equal(back.vertices, v.astype(np.float32))
+    np.testing.assert_array_equal(back.faces, f)
+    with pytest.raises(ValueError, match="face indices"):
+        _write.ply_bytes(v, -f)
+
+
 def test_obj_writer_matches_trimesh_export(tmp_path: pathlib.Path) -> None:
     """The fast OBJ text equals trimesh's OBJ export line for line (comment lines aside) and
     reads back to the same vertices (8 decimals) and faces."""
