@@ -157,6 +157,7 @@ class SMPLifyXEngine:
                         "body_prior": self.prior.kind,
                         "stage_steps": np.asarray(out["stage_steps"][i]),
                         "stage_capped": np.asarray(out["stage_capped"][i]),
+                        "collision_overflow": bool(out["collision_overflow"][i]),
                         "hypothesis": int(out["hypothesis"][i]),
                         "hypothesis_name": out["hypothesis_names"][i],
                         "hypothesis_losses": np.asarray(out["hypothesis_losses"][i]),

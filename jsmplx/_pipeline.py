@@ -446,8 +446,10 @@ def result_to_dict(
 def _fit_summary(result: PersonResult, summary: RunSummary) -> dict[str, Any]:
     """The search and stop record of one person for ``summary.json`` (from the engine's
     extras, where present): the winning hypothesis, every hypothesis's final loss (None where
-    pruned) and the stages that stopped on their cap; counts persons with a capped stage in
-    ``summary["fit"]["persons_with_capped_stages"]``."""
+    pruned), the stages that stopped on their cap and whether a collision detection overflowed
+    one of its fixed buffers (its pairs beyond the buffer were not penalised); counts persons
+    with a capped stage in ``summary["fit"]["persons_with_capped_stages"]`` and, where the
+    engine reports it, those with an overflow in ``["persons_with_collision_overflow"]``."""
     ex, out = result.extras, {}
     if "hypothesis" in ex:
         out["hypothesis"] = int(ex["hypothesis"])
@@ -459,6 +461,13 @@ def _fit_summary(result: PersonResult, summary: RunSummary) -> dict[str, Any]:
         out["stages_capped"] = [int(i) for i in np.flatnonzero(capped)]
         fit = summary.extra.setdefault("fit", {"persons_with_capped_stages": 0})
         fit["persons_with_capped_stages"] += int(capped.any())
+    if "collision_overflow" in ex:
+        over = bool(np.any(ex["collision_overflow"]))
+        out["collision_overflow"] = over
+        fit = summary.extra.setdefault("fit", {"persons_with_capped_stages": 0})
+        fit["persons_with_collision_overflow"] = (
+            fit.get("persons_with_collision_overflow", 0) + int(over)
+        )
     return out
 
 

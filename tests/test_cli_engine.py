@@ -184,6 +184,8 @@ def test_demo_command_fits_every_person(runs: dict[str, Any]) -> None:
     assert np.isfinite(report["accuracy_mm"]["pa_mpjpe_body_mm"])
     assert first["summary"]["persons"]["refit_changed"] == {
         "inputs": 0, "settings": 0, "unrecorded": 0}  # fmt: skip
+    # the engine reports collision-buffer overflows (none: these fits have no collision term)
+    assert first["summary"]["fit"]["persons_with_collision_overflow"] == 0
     # the command line splits the CPU into host devices (one person fitted on each at once)
     devices = first["summary"]["devices"]
     if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
@@ -196,6 +198,7 @@ def test_demo_command_fits_every_person(runs: dict[str, Any]) -> None:
                     "focal_length", "loss", "gender"):  # fmt: skip
             assert key in res, key
         assert np.asarray(res["body_pose"]).size == 32
+        assert res["collision_overflow"] is False
         assert np.asarray(res["body_pose_aa"]).size == 63
         mesh = trimesh.load(out / "meshes" / stem / f"{person:03d}.obj", process=False)
         assert mesh.vertices.shape[0] > 10000

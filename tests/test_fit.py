@@ -544,6 +544,12 @@ def test_summary_records_the_search_and_the_capped_stages():
                           "hypothesis_losses": [5.0, None, 3.0], "stages_capped": [1]}  # fmt: skip
     assert entries[2]["stages_capped"] == [0, 2]
     assert summary.to_json()["fit"] == {"persons_with_capped_stages": 2}
+    # a collision buffer's overflow (the engine's extra): per person and counted
+    for over in (True, False, True):
+        res = PersonResult(*([z] * 16), focal_length=5000.0, extras={"collision_overflow": over})
+        assert _fit_summary(res, summary) == {"collision_overflow": over}
+    assert summary.to_json()["fit"] == {"persons_with_capped_stages": 2,
+                                        "persons_with_collision_overflow": 2}  # fmt: skip
 
 
 def test_serialised_fit_program_equals_the_traced_one(model, batch, tmp_path):
