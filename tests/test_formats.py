@@ -432,7 +432,8 @@ def test_engine_fits_each_keypoint_format_with_its_own_problem(
             vertices=rng.normal(size=(p, nv, 3)) * 0.3 + out["var_transl"][:, None],
             loss=tag, stage_losses=np.zeros((p, 5)), valid=np.ones(p, bool),
             flipped=np.zeros(p, bool), stage_steps=np.zeros((p, 6), int),
-            stage_capped=np.zeros((p, 6), bool), hypothesis=np.zeros(p, int),
+            stage_capped=np.zeros((p, 6), bool), collision_overflow=np.zeros(p, bool),
+            hypothesis=np.zeros(p, int),
             hypothesis_names=[f"h{int(t)}" for t in tag], hypothesis_losses=np.zeros((p, 8)),
             hypothesis_prune_losses=np.zeros((p, 8)),
         )  # fmt: skip
