@@ -451,6 +451,7 @@ def _fit_summary(result: PersonResult, summary: RunSummary) -> dict[str, Any]:
     with a capped stage in ``summary["fit"]["persons_with_capped_stages"]`` and, where the
     engine reports it, those with an overflow in ``["persons_with_collision_overflow"]``."""
     ex, out = result.extras, {}
+    record = lambda: summary.extra.setdefault("fit", {"persons_with_capped_stages": 0})  # noqa: E731
     if "hypothesis" in ex:
         out["hypothesis"] = int(ex["hypothesis"])
         out["hypothesis_name"] = str(ex.get("hypothesis_name", ""))
@@ -459,15 +460,13 @@ def _fit_summary(result: PersonResult, summary: RunSummary) -> dict[str, Any]:
     if "stage_capped" in ex:
         capped = np.asarray(ex["stage_capped"], bool).reshape(-1)
         out["stages_capped"] = [int(i) for i in np.flatnonzero(capped)]
-        fit = summary.extra.setdefault("fit", {"persons_with_capped_stages": 0})
-        fit["persons_with_capped_stages"] += int(capped.any())
+        record()["persons_with_capped_stages"] += int(capped.any())
     if "collision_overflow" in ex:
         over = bool(np.any(ex["collision_overflow"]))
         out["collision_overflow"] = over
-        fit = summary.extra.setdefault("fit", {"persons_with_capped_stages": 0})
-        fit["persons_with_collision_overflow"] = (
-            fit.get("persons_with_collision_overflow", 0) + int(over)
-        )
+        fit = record()
+        fit["persons_with_collision_overflow"] = fit.get("persons_with_collision_overflow", 0)
+        fit["persons_with_collision_overflow"] += int(over)
     return out
 
 

@@ -206,7 +206,7 @@ def ply_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
     three ``int`` indices (int32, 0-based), in the given order. The same header and body as
     trimesh's binary PLY export but for its comment line; written here so that a run does not
     import trimesh (about 0.5 s) to save its meshes."""
-    v = np.ascontiguousarray(np.asarray(vertices, np.float64).reshape(-1, 3), "<f4")
+    v = np.ascontiguousarray(np.asarray(vertices).reshape(-1, 3), "<f4")
     f = np.asarray(faces, np.int64).reshape(-1, 3)
     if f.size and (f.min() < 0 or f.max() >= 2**31):
         raise ValueError("ply_bytes: face indices must lie in [0, 2^31)")

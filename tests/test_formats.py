@@ -432,7 +432,7 @@ def test_engine_fits_each_keypoint_format_with_its_own_problem(
             vertices=rng.normal(size=(p, nv, 3)) * 0.3 + out["var_transl"][:, None],
             loss=tag, stage_losses=np.zeros((p, 5)), valid=np.ones(p, bool),
             flipped=np.zeros(p, bool), stage_steps=np.zeros((p, 6), int),
-            stage_capped=np.zeros((p, 6), bool), collision_overflow=np.zeros(p, bool),
+            stage_capped=np.zeros((p, 6), bool), collision_overflow=tag == 1.0,
             hypothesis=np.zeros(p, int),
             hypothesis_names=[f"h{int(t)}" for t in tag], hypothesis_losses=np.zeros((p, 8)),
             hypothesis_prune_losses=np.zeros((p, 8)),
@@ -453,6 +453,8 @@ def test_engine_fits_each_keypoint_format_with_its_own_problem(
     res = eng.fit_batch(batch)
     assert [c.surface is not None for c in calls] == [False, True]  # one call per format
     assert [r.extras["hypothesis_name"] for r in res] == ["h0", "h1", "h2"]  # slot order
+    # fit's collision-buffer overflow reaches the slot it belongs to (slot 1's fit overflowed)
+    assert [r.extras["collision_overflow"] for r in res] == [False, True, False]
     assert [float(r.camera_translation[0]) for r in res] == [0.0, 1.0, 2.0]
     ids = eng.problem_for("coco17").surface.vertex_ids
     hips = keypoints.surface_targets("coco17", eng.model)[1][:, 0]
