@@ -30,7 +30,7 @@ def environment() -> dict[str, str]:
         "jax": jax.__version__,
         "numpy": np.__version__,
     }
-    for mod in ("optimistix", "jaxopt"):
+    for mod in ("ml_dtypes", "optimistix", "jaxopt"):
         try:
             info[mod] = __import__(mod).__version__
         except Exception:  # noqa: BLE001

@@ -18,6 +18,8 @@ load average at the start and end is recorded: the machine may be shared.
 ``--baseline-tree PATH`` runs every size also with the ``jsmplx`` package of another source
 tree (for example a ``git worktree`` of an earlier commit), alternating with this tree for
 ``--rounds`` rounds, each run with its own fresh cache: a paired, same-session comparison.
+``--baseline-python PATH`` (small job) runs the baseline pair with another interpreter, for
+example a virtual environment with other dependency versions, on the same source tree.
 """
 
 from __future__ import annotations
@@ -66,16 +68,17 @@ def run_fit(
     cache: pathlib.Path,
     extra: list[str],
     tree: pathlib.Path | None = None,
+    python: pathlib.Path | None = None,
 ) -> dict[str, float]:
     """One ``python -m jsmplx fit`` process: wall s, peak RSS (MiB) and its summary timing.
     ``tree``: the source tree whose ``jsmplx`` runs (put first on ``PYTHONPATH``); default the
-    installed one."""
+    installed one. ``python``: the interpreter (default this one)."""
     env = dict(os.environ, JSMPLX_CACHE=str(cache))
     if tree is not None:
         env["PYTHONPATH"] = os.pathsep.join([str(tree), env.get("PYTHONPATH", "")]).rstrip(
             os.pathsep
         )
-    cmd = [sys.executable, "-m", "jsmplx", "fit", "--data-folder", str(data),
+    cmd = [str(python or sys.executable), "-m", "jsmplx", "fit", "--data-folder", str(data),
            "--output-folder", str(out), "--no-progress", "-q", *extra]  # fmt: skip
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env, cwd=tree)
@@ -98,30 +101,39 @@ def run_fit(
 
 
 def small_job(
-    n: int, argv: list[str] | None, record: bool, baseline_tree: pathlib.Path | None = None
+    n: int,
+    argv: list[str] | None,
+    record: bool,
+    baseline_tree: pathlib.Path | None = None,
+    baseline_python: pathlib.Path | None = None,
 ) -> None:
     """A user's small job: ``jsmplx fit`` of ``n`` frames with a fresh cache folder (cold:
     everything compiled), then the same command again (warm: programs from the cache). The
     baseline in the same run is the same pair with ``--cpu-devices 1`` (one XLA:CPU device, as
     before the command line split the CPU into host devices), or, with ``baseline_tree``, the
-    same pair with that source tree's ``jsmplx``."""
+    same pair with that source tree's ``jsmplx``, or, with ``baseline_python``, the same pair
+    run by that interpreter (its own installed dependencies) on this source tree."""
     from jsmplx import cpu_device_count
 
     load0 = os.getloadavg()
     default = f"default ({cpu_device_count()} host devices)"
-    configs: list[tuple[str, list[str], pathlib.Path | None]] = [
-        ("--cpu-devices 1 (baseline)", ["--cpu-devices", "1"], None),
-        (default, [], None),
+    here = pathlib.Path(__file__).resolve().parents[1]
+    configs: list[tuple[str, list[str], pathlib.Path | None, pathlib.Path | None]] = [
+        ("--cpu-devices 1 (baseline)", ["--cpu-devices", "1"], None, None),
+        (default, [], None, None),
     ]
     if baseline_tree is not None:
-        configs[0] = (f"baseline {baseline_tree.resolve()}, {default}", [], baseline_tree)
+        configs[0] = (f"baseline {baseline_tree.resolve()}, {default}", [], baseline_tree, None)
+    elif baseline_python is not None:
+        configs[0] = (f"baseline interpreter {baseline_python}, {default}", [], here,
+                      baseline_python)  # fmt: skip
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         root = pathlib.Path(tmp)
         data = write_base(root / "data", n)
-        for c, (label, extra, tree) in enumerate(configs):
+        for c, (label, extra, tree, python) in enumerate(configs):
             for k, kind in enumerate(("cold (fresh cache)", "warm (same cache)")):
-                r = run_fit(data, root / f"out{c}{k}", root / f"cache{c}", extra, tree)
+                r = run_fit(data, root / f"out{c}{k}", root / f"cache{c}", extra, tree, python)
                 runs.append((f"{label}, {kind}", r))
                 print(f"{label}, {kind}: {r['wall_s']:.1f} s", flush=True)
     load1 = os.getloadavg()
@@ -137,6 +149,9 @@ def small_job(
         + (
             "once with a baseline source tree and once with this one. 'other' is "
             if baseline_tree is not None
+            else "once with a baseline interpreter (its own installed dependencies, this source "
+            "tree) and once with this one. 'other' is "
+            if baseline_python is not None
             else "once with one XLA:CPU device (baseline) and once with the default host "
             "devices. 'other' is "
         )
@@ -161,10 +176,13 @@ def main(argv: list[str] | None = None) -> None:
                     help="instead: N frames cold then warm (issue 14: 8)")  # fmt: skip
     ap.add_argument("--baseline-tree", type=pathlib.Path, default=None, metavar="PATH",
                     help="also run each size with this tree's jsmplx, alternating")  # fmt: skip
+    ap.add_argument("--baseline-python", type=pathlib.Path, default=None, metavar="PATH",
+                    help="small job: the baseline pair with this interpreter")  # fmt: skip
     ap.add_argument("--rounds", type=int, default=1, help="runs per tree and size")
     args = ap.parse_args(argv)
     if args.small_job:
-        small_job(args.small_job, argv, not args.no_record, args.baseline_tree)
+        small_job(args.small_job, argv, not args.no_record, args.baseline_tree,
+                  args.baseline_python)  # fmt: skip
         return
     sizes = [int(s) for s in (args.frames or ("8,16" if args.quick else "100,1000")).split(",")]
     bs = args.batch_size or (8 if args.quick else 64)
