@@ -180,6 +180,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="small job: the baseline pair with this interpreter")  # fmt: skip
     ap.add_argument("--rounds", type=int, default=1, help="runs per tree and size")
     args = ap.parse_args(argv)
+    if args.baseline_python is not None and (not args.small_job or args.baseline_tree):
+        ap.error("--baseline-python goes with --small-job, without --baseline-tree")
     if args.small_job:
         small_job(args.small_job, argv, not args.no_record, args.baseline_tree,
                   args.baseline_python)  # fmt: skip
