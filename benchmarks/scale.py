@@ -18,8 +18,11 @@ load average at the start and end is recorded: the machine may be shared.
 ``--baseline-tree PATH`` runs every size also with the ``jsmplx`` package of another source
 tree (for example a ``git worktree`` of an earlier commit), alternating with this tree for
 ``--rounds`` rounds, each run with its own fresh cache: a paired, same-session comparison.
-``--baseline-python PATH`` (small job) runs the baseline pair with another interpreter, for
-example a virtual environment with other dependency versions, on the same source tree.
+``--warm-cache`` times a user's second job: each run's compile cache is filled first by an
+untimed 2-frame job with the same options (one person per compiled call, so the same
+program). ``--baseline-python PATH`` (small job) runs the baseline pair with another
+interpreter, for example a virtual environment with other dependency versions, on the same
+source tree.
 """
 
 from __future__ import annotations
@@ -179,6 +182,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--baseline-python", type=pathlib.Path, default=None, metavar="PATH",
                     help="small job: the baseline pair with this interpreter")  # fmt: skip
     ap.add_argument("--rounds", type=int, default=1, help="runs per tree and size")
+    ap.add_argument("--warm-cache", action="store_true",
+                    help="fill each run's cache with a 2-frame job first (untimed)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.baseline_python is not None and (not args.small_job or args.baseline_tree):
         ap.error("--baseline-python goes with --small-job, without --baseline-tree")
@@ -198,11 +203,14 @@ def main(argv: list[str] | None = None) -> None:
         trees: list[tuple[str, pathlib.Path | None]] = [("this tree", None)]
         if args.baseline_tree is not None:
             trees.append((f"baseline {args.baseline_tree.resolve()}", args.baseline_tree))
+        warm_data = write_data(root / "warm", 2, base) if args.warm_cache else None
         for n in sizes:
             data = write_data(root / f"data{n}", n, base)
             for k in range(args.rounds):
                 for name, tree in trees:
                     tag = f"{n}_{k}_{len(rows)}"
+                    if args.warm_cache:  # the same compiled program: one person per call
+                        run_fit(warm_data, root / f"warm{tag}", root / f"cache{tag}", extra, tree)
                     r = run_fit(data, root / f"out{tag}", root / f"cache{tag}", extra, tree)
                     rows.append((n, dict(r, tree=name, round=k + 1)))
                     print(f"N={n} {name} round {k + 1}: {r['wall_s']:.1f} s wall, "
@@ -238,8 +246,15 @@ def main(argv: list[str] | None = None) -> None:
         f"`jsmplx fit` end to end on synthetic single-person frames (procedural body, exact 2D "
         f"keypoints; {args.distinct} distinct frames repeated under new names), "
         f"options `{' '.join(extra)}`, the others at their defaults (default: VPoser demo "
-        "prior, collision stages, overlays and meshes written), a fresh compile cache per run "
-        "(compilation included in the wall time). Peak RSS = ru_maxrss of the fit process. "
+        "prior, collision stages, overlays and meshes written), "
+        + (
+            "each run's compile cache filled first by a 2-frame job with the same options (a "
+            "user's second job: the programs are loaded, not compiled; the 2-frame job is not "
+            "timed). "
+            if args.warm_cache
+            else "a fresh compile cache per run (compilation included in the wall time). "
+        )
+        + "Peak RSS = ru_maxrss of the fit process. "
         "The command line writes each batch on a worker thread while it fits the next, so the "
         "fit and render + write columns overlap and add up to more than the wall time. "
         + growth_text

@@ -66,3 +66,22 @@ def test_page_faults_counts_fresh_pages():
         assert 0.95 * pages <= faults <= 1.1 * pages
     assert system_s >= 0.0 and wall_s > 0.0
     assert malloc_setting().startswith("GLIBC_TUNABLES=")
+
+
+def test_scale_baseline_python_needs_the_small_job(capsys, monkeypatch):
+    """``--baseline-python`` only means something for the small job's baseline pair, and not
+    beside ``--baseline-tree``: elsewhere it would be ignored, so the benchmark refuses it
+    before writing any frame."""
+    from benchmarks import scale
+
+    def no_frames(*args, **kwargs):
+        raise AssertionError("the benchmark started")
+
+    monkeypatch.setattr(scale, "write_base", no_frames)
+    main = scale.main
+    both = ["--small-job", "8", "--baseline-python", "p", "--baseline-tree", "t"]
+    for argv in (["--baseline-python", "/usr/bin/python3"], both):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert "--baseline-python goes with --small-job" in capsys.readouterr().err
