@@ -465,8 +465,9 @@ def _fit_summary(result: PersonResult, summary: RunSummary) -> dict[str, Any]:
         over = bool(np.any(ex["collision_overflow"]))
         out["collision_overflow"] = over
         fit = record()
-        fit["persons_with_collision_overflow"] = fit.get("persons_with_collision_overflow", 0)
-        fit["persons_with_collision_overflow"] += int(over)
+        fit["persons_with_collision_overflow"] = (
+            fit.get("persons_with_collision_overflow", 0) + int(over)
+        )
     return out
 
 

@@ -46,10 +46,12 @@ def test_readme_python_api_example_runs(tmp_path: pathlib.Path) -> None:
     assert "README example ok" in proc.stdout
 
 
-def test_readme_engine_example_uses_what_it_names() -> None:
-    """The "Your own fitting engine" example (it needs a data folder, so it is not run here;
-    tests/test_cli.py plugs engines in the same way): it compiles, and every ``jsmplx.`` name
-    it uses is public."""
+def test_readme_engine_example_builds_an_engine() -> None:
+    """The "Your own fitting engine" example. Its command-line call needs a data folder, so it
+    is not run here (tests/test_cli.py plugs engines into the command line the same way); its
+    engine class is: built from the options the command line passes, it is a
+    :class:`jsmplx.FitEngine` wrapping the SMPLify-X engine. Every ``jsmplx.`` name the
+    example uses is public."""
     import jsmplx
 
     block = _python_blocks()[1]
@@ -57,3 +59,10 @@ def test_readme_engine_example_uses_what_it_names() -> None:
     names = set(re.findall(r"jsmplx\.(\w+)", block))
     assert {"EngineOptions", "make_engine", "Batch", "main", "run_fit"} <= names
     assert all(n in jsmplx.__all__ for n in names), names - set(jsmplx.__all__)
+    scope: dict = {}
+    exec(block.split("# the command line", 1)[0], scope)  # the imports and the class
+    options = jsmplx.EngineOptions(config=jsmplx.FitConfig(), gender="neutral", model_folder=None,
+                                   vposer_ckpt=None, num_targets=118, batch_size=2)  # fmt: skip
+    engine = scope["Engine"](options)
+    assert isinstance(engine, jsmplx.FitEngine)
+    assert isinstance(engine.inner, jsmplx.SMPLifyXEngine)
