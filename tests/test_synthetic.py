@@ -6,6 +6,7 @@ import json
 import os
 import pathlib
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -228,7 +229,31 @@ def _landmark_points(a: dict[str, np.ndarray]) -> np.ndarray:
                            .reshape(-1, 3)])  # fmt: skip
 
 
-def test_generation_is_deterministic_and_equals_the_shipped_body(raw):
+def test_cache_file_holds_the_shipped_arrays_with_float32_pose_directions(cache, raw, tmp_path):
+    # the cache stores what jsmplx/data ships, value for value; only the zero pose directions
+    # are float32 (CACHE_FORMAT "2": half the bytes to inflate at every model load)
+    with np.load(_build.SHIPPED_NEUTRAL, allow_pickle=False) as data:
+        shipped = {k: data[k] for k in data.files}
+    assert sorted(raw) == sorted([*shipped, "cache_format"])
+    assert str(raw["cache_format"]) == _build.CACHE_FORMAT
+    assert shipped["posedirs"].dtype == np.float64 and raw["posedirs"].dtype == np.float32
+    for key in shipped:
+        np.testing.assert_array_equal(raw[key], shipped[key], err_msg=key)
+        if key != "posedirs":
+            assert raw[key].dtype == shipped[key].dtype, key
+    m32 = jsmplx.load_model(synthetic.model_path(), dtype=jnp.float64)
+    old = dict(raw)
+    old.pop("cache_format")
+    old["posedirs"] = shipped["posedirs"]
+    _build._write_atomic(tmp_path / "SMPLX_NEUTRAL.npz", old)  # a cache file of format "1"
+    assert not _build._current(tmp_path / "SMPLX_NEUTRAL.npz")  # rewritten when met
+    m64 = jsmplx.load_model(tmp_path / "SMPLX_NEUTRAL.npz", dtype=jnp.float64)
+    assert m64.posedirs_cm.dtype == m32.posedirs_cm.dtype == jnp.float64
+    for a, b in zip(jax.tree_util.tree_leaves(m32), jax.tree_util.tree_leaves(m64), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_generation_is_deterministic_and_equals_the_shipped_body():
     # the cache's file comes from the shipped arrays (jsmplx/data), which must be what the
     # generator makes now. Where this CPU reproduces the shipped mesh bit for bit, every array
     # must be equal bit for bit. Where its floating point differs (numpy and OpenBLAS pick other
@@ -236,7 +261,9 @@ def test_generation_is_deterministic_and_equals_the_shipped_body(raw):
     # generation must still be deterministic on this machine, and the body the same body:
     # bounds set near what was measured there (surface 3.0 mm, joints 1.2e-7 m, landmarks and
     # vertex joints exact, the contour landmarks 7e-8 m, skinning labels 99.7 % equal)
-    assert _build._current(_build.SHIPPED_NEUTRAL)
+    assert _build._current(_build.SHIPPED_NEUTRAL, cache_format=None)
+    with np.load(_build.SHIPPED_NEUTRAL, allow_pickle=False) as data:
+        raw = {k: data[k] for k in data.files}
     again = _build.generate_arrays()
     assert sorted(again) == sorted(raw)
     np.testing.assert_array_equal(again["generation_stats"][2:], raw["generation_stats"][2:])

@@ -30,6 +30,7 @@ from ._spec import (
 __all__ = [
     "GENERATOR_VERSION",
     "GENDER_VERSION",
+    "CACHE_FORMAT",
     "cache_dir",
     "generate_arrays",
     "gendered_arrays",
@@ -44,6 +45,12 @@ GENERATOR_VERSION = "2"
 #: Version of the male / female bodies derived from the neutral one (``gendered_arrays``);
 #: their files store ``f"{GENERATOR_VERSION}.g{GENDER_VERSION}"``.
 GENDER_VERSION = "3"
+
+#: Version of how the cache stores the arrays (not what they are): "2" keeps ``posedirs`` in
+#: float32. The stand-in's pose directions are all zero, so float32 holds them exactly, and a
+#: model load inflates 61 MB instead of 122 MB (0.40–0.64 s → 0.25 s for ``load_model`` on the
+#: 2-core CPU). Cache files of an older format are rewritten; the shipped file is not a cache.
+CACHE_FORMAT = "2"
 
 #: Official SMPL-X face count; the decimation aims at it so timings transfer.
 TARGET_FACES = 20908
@@ -236,10 +243,16 @@ def _path(layout: str, gender: str) -> pathlib.Path:
     return cache_dir() / layout / f"{_FILES[layout]}_{gender.upper()}.npz"
 
 
-def _current(path: pathlib.Path, version: str = GENERATOR_VERSION) -> bool:
+def _current(
+    path: pathlib.Path, version: str = GENERATOR_VERSION, cache_format: str | None = CACHE_FORMAT
+) -> bool:
+    """Whether ``path`` holds arrays of generator ``version`` (and, unless ``cache_format`` is
+    None, was written in the cache's current :data:`CACHE_FORMAT`)."""
     try:
         with np.load(path, allow_pickle=False) as data:
-            return str(data["generator_version"]) == version
+            if str(data["generator_version"]) != version:
+                return False
+            return cache_format is None or str(data["cache_format"]) == cache_format
     except (OSError, KeyError, ValueError, EOFError):
         return False
 
@@ -258,11 +271,20 @@ def _write_atomic(path: pathlib.Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def write_models(body: dict[str, np.ndarray], gender: str = "neutral") -> dict[str, pathlib.Path]:
-    """Write the three layouts of ``body`` into the cache; returns their paths."""
+    """Write the three layouts of ``body`` into the cache; returns their paths.
+
+    The files hold the official keys and shapes; ``posedirs`` is stored in float32 (exact for
+    the stand-in's zero directions, :data:`CACHE_FORMAT`), where official files use float64.
+    """
     paths = {}
     for layout in ("smplh", "smpl", "smplx"):  # SMPL-X last: its presence marks completion
         paths[layout] = _path(layout, gender)
-        _write_atomic(paths[layout], layout_arrays(body, layout))
+        arrays = layout_arrays(body, layout)
+        if not np.array_equal(arrays["posedirs"].astype(np.float32), arrays["posedirs"]):
+            raise ValueError("posedirs do not fit float32 exactly; the cache stores them so")
+        arrays["posedirs"] = arrays["posedirs"].astype(np.float32)
+        arrays["cache_format"] = np.array(CACHE_FORMAT)
+        _write_atomic(paths[layout], arrays)
     return paths
 
 
@@ -276,7 +298,7 @@ SHIPPED_NEUTRAL = pathlib.Path(__file__).resolve().parents[1] / "data" / "proced
 def neutral_arrays() -> dict[str, np.ndarray]:
     """The neutral body's SMPL-X arrays: the shipped file (:data:`SHIPPED_NEUTRAL`) when it
     holds the current generator version, else :func:`generate_arrays`."""
-    if _current(SHIPPED_NEUTRAL):
+    if _current(SHIPPED_NEUTRAL, cache_format=None):
         with np.load(SHIPPED_NEUTRAL, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
     return generate_arrays()
