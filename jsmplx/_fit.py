@@ -50,7 +50,13 @@ from ._objective import (
     with_decoder_weights,
     without_face,
 )
-from ._rotations import matrix_to_axis_angle, rodrigues
+from ._rotations import (
+    host_axis_angle,
+    host_quaternion,
+    host_quaternion_product,
+    matrix_to_axis_angle,
+    rodrigues,
+)
 from ._solver import DEFAULT_METHOD, LBFGSMemory, SolveStats, _ravel, minimize, minimize_stages
 from ._subset import pose_feature
 
@@ -450,15 +456,14 @@ def make_hypotheses(problem: FitProblem, k: int, dtype: Any = None) -> Hypothese
     if not 1 <= k <= len(HYPOTHESES):
         raise ValueError(f"hypotheses must be in 1..{len(HYPOTHESES)}, got {k}")
     dt = problem.model.v_template.dtype if dtype is None else dtype
-    from scipy.spatial.transform import Rotation
-
-    base = Rotation.from_rotvec(_pi_about(0))
+    base = host_quaternion(_pi_about(0))
     dim = problem.prior.dim
     draws = np.random.default_rng(0).normal(size=(8, dim)) * 0.5
     orients, bodies = [], []
     for _, turn, tilt, pose in HYPOTHESES[:k]:
-        rot = base * Rotation.from_rotvec([0.0, turn, 0.0]) * Rotation.from_rotvec([tilt, 0, 0])
-        orients.append(rot.as_rotvec())
+        rot = host_quaternion_product(base, host_quaternion(np.array([0.0, turn, 0.0])))
+        rot = host_quaternion_product(rot, host_quaternion(np.array([tilt, 0.0, 0.0])))
+        orients.append(host_axis_angle(rot))
         if pose == "mean":
             body = np.zeros(dim)
         elif pose.startswith("sample:"):

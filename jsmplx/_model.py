@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import pathlib
 import pickle
+import sys
 import zipfile
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -18,7 +19,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.sparse
 from jaxtyping import Array, Float, Int
 
 from ._safe_pickle import UnsafePickleError, load_array_pickle
@@ -216,7 +216,8 @@ def _get(raw: Mapping[str, Any], key: str, path: pathlib.Path) -> np.ndarray:
     if key not in raw:
         raise ModelFileError(f"{path}: missing key '{key}'")
     value = raw[key]
-    if scipy.sparse.issparse(value):
+    sparse = sys.modules.get("scipy.sparse")  # a sparse value comes with its module loaded
+    if sparse is not None and sparse.issparse(value):
         value = value.toarray()
     try:
         return np.asarray(value)

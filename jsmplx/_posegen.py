@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._rotations import host_euler_zyx
+
 __all__ = [
     "JOINT_NAMES",
     "JOINT_LIMITS_DEG",
@@ -147,12 +149,9 @@ def clip_to_limits(euler_deg: np.ndarray) -> np.ndarray:
 
 def euler_to_axis_angle(euler_deg: np.ndarray) -> np.ndarray:
     """(…, 3) Euler angles in degrees (x, y, z; intrinsic ZYX, ``R = Rz·Ry·Rx``) → axis-angle."""
-    flat = euler_deg.reshape(-1, 3)
-    # intrinsic ZYX: R = Rz(z) · Ry(y) · Rx(x)
-    from scipy.spatial.transform import Rotation  # here: scipy.spatial costs 0.1 s at import
-
-    rot = Rotation.from_euler("ZYX", flat[:, ::-1], degrees=True)
-    return rot.as_rotvec().reshape(euler_deg.shape)
+    # intrinsic ZYX: R = Rz(z) · Ry(y) · Rx(x), in numpy (scipy.spatial costs 0.2–0.4 s to
+    # import; the same values bit for bit, tests/test_rotations.py)
+    return host_euler_zyx(np.asarray(euler_deg).reshape(-1, 3)).reshape(np.shape(euler_deg))
 
 
 def sample_body_poses(

@@ -140,3 +140,67 @@ def axis_rotation(axis: int, angle: float) -> np.ndarray:
     r = np.eye(3)
     r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
     return r
+
+
+
+# Host-side (numpy, float64) quaternion helpers for set-up code: the starting orientations of
+# the search and the archetype poses. They follow ``scipy.spatial.transform.Rotation``'s
+# conventions and arithmetic step for step (``tests/test_rotations.py`` checks equality bit for
+# bit), so that the fits do not import scipy.spatial (0.2–0.4 s per process).
+
+
+def host_quaternion(rotvec: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(x, y, z, w)`` of axis-angle ``rotvec`` (…, 3):
+    ``(sin(θ/2)/θ · rotvec, cos(θ/2))``, θ = ‖rotvec‖, with the Taylor series
+    ``1/2 − θ²/48 + θ⁴/3840`` of ``sin(θ/2)/θ`` at θ ≤ 1e-3."""
+    v = np.asarray(rotvec, np.float64)
+    angle = np.linalg.norm(v, axis=-1)
+    small = angle <= 1e-3
+    a2 = angle * angle
+    safe = np.where(small, 1.0, angle)
+    scale = np.where(small, 0.5 - a2 / 48 + a2 * a2 / 3840, np.sin(angle / 2) / safe)
+    return np.concatenate([scale[..., None] * v, np.cos(angle / 2)[..., None]], axis=-1)
+
+
+def host_quaternion_product(p: np.ndarray, q: np.ndarray, normalise: bool = True) -> np.ndarray:
+    """Hamilton product ``p ∘ q`` of ``(x, y, z, w)`` quaternions: the rotation ``q`` followed
+    by ``p`` (matrix ``R(p) · R(q)``), divided by its norm unless ``normalise`` is False."""
+    cross = np.cross(p[..., :3], q[..., :3])
+    vec = [p[..., 3] * q[..., i] + q[..., 3] * p[..., i] + cross[..., i] for i in range(3)]
+    w = p[..., 3] * q[..., 3]
+    for i in range(3):  # subtracted in this order, as scipy does
+        w = w - p[..., i] * q[..., i]
+    out = np.stack([*vec, w], axis=-1)
+    return out / np.sqrt(np.sum(out * out, axis=-1))[..., None] if normalise else out
+
+
+def host_axis_angle(quaternion: np.ndarray) -> np.ndarray:
+    """Axis-angle (…, 3) of a unit quaternion ``(x, y, z, w)``, angle in ``[0, π]``: the sign
+    with ``w > 0`` (at ``w = 0`` the first non-zero of x, y, z positive), θ = 2 atan2(‖v‖, w),
+    ``v · θ/sin(θ/2)`` with the Taylor series ``2 + θ²/12 + 7θ⁴/2880`` at θ ≤ 1e-3."""
+    q = np.asarray(quaternion, np.float64)
+    x, y, z, w = (q[..., i] for i in range(4))
+    flip = (w < 0) | ((w == 0) & ((x < 0) | ((x == 0) & ((y < 0) | ((y == 0) & (z < 0))))))
+    q = np.where(flip[..., None], -q, q)
+    angle = 2 * np.arctan2(np.linalg.norm(q[..., :3], axis=-1), q[..., 3])
+    small = angle <= 1e-3
+    a2 = angle * angle
+    scale = np.where(small, 2 + a2 / 12 + 7 * a2 * a2 / 2880, angle / (np.sin(angle / 2) + small))
+    return scale[..., None] * q[..., :3]
+
+
+def host_euler_zyx(euler_deg: np.ndarray) -> np.ndarray:
+    """Axis-angle (…, 3) of intrinsic ZYX Euler angles in degrees, given as (x, y, z):
+    ``R = Rz(z) · Ry(y) · Rx(x)``, the elementary quaternions composed in that order."""
+    rad = np.asarray(euler_deg, np.float64) * (np.pi / 180.0)
+
+    def elementary(axis: int) -> np.ndarray:
+        q = np.zeros((*rad.shape[:-1], 4))
+        q[..., 3] = np.cos(rad[..., axis] / 2.0)
+        q[..., axis] = np.sin(rad[..., axis] / 2.0)
+        return q
+
+    q = elementary(2)
+    for axis in (1, 0):
+        q = host_quaternion_product(q, elementary(axis), normalise=False)
+    return host_axis_angle(q)

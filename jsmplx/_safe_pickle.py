@@ -15,7 +15,6 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
-import scipy.sparse
 from numpy._core import multiarray as _multiarray
 
 __all__ = [
@@ -56,19 +55,21 @@ class _ChumpyArray(AttributeShim):
 class _SparseMatrix(AttributeShim):
     """``scipy.sparse`` CSC / CSR matrix, rebuilt from data / indices / indptr / shape."""
 
-    kind: Any = scipy.sparse.csc_matrix
+    kind: str = "csc_matrix"
 
     def to_scipy(self) -> Any:
+        import scipy.sparse  # here: importing it costs every process 0.1 s
+
         s = self.state
         if not isinstance(s, Mapping) or not {"data", "indices", "indptr"} <= set(s):
             raise pickle.UnpicklingError("sparse matrix without data/indices/indptr")
         shape = tuple(int(n) for n in s.get("_shape", s.get("shape")))
         arrays = (np.asarray(s["data"]), np.asarray(s["indices"]), np.asarray(s["indptr"]))
-        return self.kind(arrays, shape=shape)
+        return getattr(scipy.sparse, self.kind)(arrays, shape=shape)
 
 
 class _CsrMatrix(_SparseMatrix):
-    kind = scipy.sparse.csr_matrix
+    kind = "csr_matrix"
 
 
 def _reconstructor(cls: type, base: type, state: Any) -> Any:

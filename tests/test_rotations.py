@@ -134,3 +134,47 @@ def test_vmap_and_jit_agree() -> None:
     np.testing.assert_allclose(
         jax.jit(matrix_to_axis_angle)(r), matrix_to_axis_angle(r), atol=1e-12
     )
+
+
+def test_host_quaternion_helpers_equal_scipy_bit_for_bit() -> None:
+    # the search's starting orientations and the archetype poses were made with
+    # scipy.spatial.transform.Rotation; the numpy helpers that replace it must give the same
+    # float64 values, including angles near 0 (Taylor branches), π (sign choice) and w = 0
+    from scipy.spatial.transform import Rotation
+
+    from jsmplx._fit import HYPOTHESES, _pi_about, make_hypotheses
+    from jsmplx._rotations import (
+        host_axis_angle,
+        host_euler_zyx,
+        host_quaternion,
+        host_quaternion_product,
+    )
+
+    rng = np.random.default_rng(7)
+    v = _random_axis_angle(rng, 4000, np.pi)
+    v[:200] *= 1e-5
+    v[200:210] = [np.pi, 0, 0]
+    w = _random_axis_angle(rng, 4000, np.pi)
+    np.testing.assert_array_equal(host_quaternion(v), Rotation.from_rotvec(v).as_quat())
+    both = host_axis_angle(host_quaternion_product(host_quaternion(v), host_quaternion(w)))
+    want = (Rotation.from_rotvec(v) * Rotation.from_rotvec(w)).as_rotvec()
+    np.testing.assert_array_equal(both, want)
+    e = rng.uniform(-180, 180, size=(4000, 3))
+    e[:20] = 0.0
+    e[20:40, 1] = 90.0
+    want = Rotation.from_euler("ZYX", e[:, ::-1], degrees=True).as_rotvec()
+    np.testing.assert_array_equal(host_euler_zyx(e), want)
+    base = Rotation.from_rotvec(_pi_about(0))
+    turn = lambda t: Rotation.from_rotvec([0.0, t, 0.0])  # noqa: E731
+    tilt = lambda a: Rotation.from_rotvec([a, 0.0, 0.0])  # noqa: E731
+    want = [(base * turn(t) * tilt(a)).as_rotvec() for _, t, a, _ in HYPOTHESES]
+
+    class _Prior:  # make_hypotheses reads only the model's dtype and the prior's kind / dim
+        kind, dim = "axis_angle", 63
+
+    class _Problem:
+        model = type("M", (), {"v_template": np.zeros(3)})()
+        prior = _Prior()
+
+    got = make_hypotheses(_Problem(), len(HYPOTHESES), np.float64)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(np.asarray(got.orient), np.stack(want))
