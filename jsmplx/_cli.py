@@ -792,6 +792,31 @@ def _configure_cpu_devices(args: argparse.Namespace) -> None:
         pass
 
 
+def run(argv: Sequence[str] | None = None, **kwargs: Any) -> None:
+    """The console script and ``python -m jsmplx``: :func:`main`, then the process exits with
+    its code. After ``fit`` and ``demo`` it exits without the interpreter's teardown
+    (``os._exit``), once their outputs are complete (every file is written atomically before
+    :func:`main` returns; pending JAX effects are awaited, ``jax.distributed`` is shut down,
+    logs and the standard streams are flushed): freeing JAX's compiled programs and arrays at
+    exit took 0.55–0.9 s of a warm 8-frame job on the 2-core CPU. An exception leaves the
+    normal way."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    code = main(argv, **kwargs)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command in ("fit", "demo"):
+        jax = sys.modules.get("jax")
+        if jax is not None:
+            jax.effects_barrier()
+            jax.distributed.shutdown()
+        import logging
+
+        logging.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        os._exit(code)
+    raise SystemExit(code)
+
+
 def main(
     argv: Sequence[str] | None = None,
     *,

@@ -259,6 +259,22 @@ def run_main(argv: list[str]) -> int:
 # --------------------------------------------------------------------------- tests
 
 
+def test_console_entry_exits_with_the_code_of_main(tmp_path: pathlib.Path) -> None:
+    # run() (the console script) leaves fit without the interpreter's teardown: its exit code
+    # and its last words must still be those of main()
+    argv = ["fit", "--data-folder", str(tmp_path / "missing"), "--output-folder"]
+    code = main([*argv, str(tmp_path / "in_process")], engine_factory=make_fake_engine)
+    argv.append(str(tmp_path / "out"))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), str(ROOT)])}
+    cmd = [sys.executable, "-c", "from jsmplx._cli import run; from test_cli import "
+           "make_fake_engine; run(engine_factory=make_fake_engine)", *argv]  # fmt: skip
+    proc = subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert code != 0 and proc.returncode == code
+    assert str(tmp_path / "missing") in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("jsmplx: complete: 0 persons")
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["failures"]
+
+
 def test_end_to_end_subprocess(tmp_path: pathlib.Path) -> None:
     data, out = tmp_path / "data", tmp_path / "out"
     sizes = _good_folder(data)
@@ -266,8 +282,9 @@ def test_end_to_end_subprocess(tmp_path: pathlib.Path) -> None:
     cmd = [
         sys.executable,
         "-c",
-        "import sys; from jsmplx._cli import main; from test_cli import make_fake_engine; "
-        "sys.exit(main(sys.argv[1:], engine_factory=make_fake_engine))",
+        # the console script's path: run() exits without the interpreter's teardown
+        "from jsmplx._cli import run; from test_cli import make_fake_engine; "
+        "run(engine_factory=make_fake_engine)",
         "fit",
         "--data_folder",
         str(data),
