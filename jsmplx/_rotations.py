@@ -142,7 +142,6 @@ def axis_rotation(axis: int, angle: float) -> np.ndarray:
     return r
 
 
-
 # Host-side (numpy, float64) quaternion helpers for set-up code: the starting orientations of
 # the search and the archetype poses. They follow ``scipy.spatial.transform.Rotation``'s
 # conventions and arithmetic step for step (``tests/test_rotations.py`` checks equality bit for
