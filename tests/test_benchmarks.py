@@ -37,26 +37,35 @@ def test_hypotheses_baseline_option():
         _option_value("pipeline=false")
 
 
+_FAULTS_SCRIPT = """
+import sys, numpy as np
+from benchmarks.forward import page_faults
+n = 64 * 2**20
+np._core.multiarray._set_madvise_hugepage(False)
+print(*page_faults(lambda: np.ones(n // 8).sum(), calls=3))
+"""
+
+
 def test_page_faults_counts_fresh_pages():
     """A call that touches a fresh 64 MB block each time (above glibc's mmap threshold, so the
     kernel hands out zeroed pages again at every call) shows one fault per 4 KB page, unless
     huge pages back the block (glibc's hugetlb tunable, or the kernel's THP mode
-    "always": fewer). numpy's own huge-page
-    advice is switched off for the check."""
+    "always": fewer). numpy's own huge-page advice is switched off for the check. Measured in
+    a fresh interpreter: in a test worker after 20 minutes of other tests the block once came
+    from memory the process had already touched (0 faults in ``make test``; not reproduced on
+    its own), so the allocator's history must not be the test's."""
     import os
-
-    import numpy as np
+    import pathlib
+    import subprocess
+    import sys
 
     from benchmarks._common import malloc_setting
-    from benchmarks.forward import page_faults
 
-    n_bytes = 64 * 2**20
-    prev = np._core.multiarray._set_madvise_hugepage(False)
-    try:
-        faults, system_s, wall_s = page_faults(lambda: np.ones(n_bytes // 8).sum(), calls=3)
-    finally:
-        np._core.multiarray._set_madvise_hugepage(prev)
-    pages = n_bytes / 4096
+    root = pathlib.Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", _FAULTS_SCRIPT], capture_output=True,
+                          text=True, cwd=root, timeout=300, check=True)  # fmt: skip
+    faults, system_s, wall_s = (float(x) for x in proc.stdout.split()[-3:])
+    pages = 64 * 2**20 / 4096
     thp = malloc_setting().rsplit("THP ", 1)[-1]
     if thp == "always":  # the kernel may back any large block with huge pages
         assert 0 < faults <= 1.1 * pages

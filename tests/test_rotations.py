@@ -170,7 +170,7 @@ def test_host_quaternion_helpers_equal_scipy_bit_for_bit() -> None:
     want = [(base * turn(t) * tilt(a)).as_rotvec() for _, t, a, _ in HYPOTHESES]
 
     class _Prior:  # make_hypotheses reads only the model's dtype and the prior's kind / dim
-        kind, dim = "axis_angle", 63
+        kind, dim = "l2", 63  # a prior on the 63-D pose itself
 
     class _Problem:
         model = type("M", (), {"v_template": np.zeros(3)})()

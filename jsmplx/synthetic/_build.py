@@ -280,9 +280,10 @@ def write_models(body: dict[str, np.ndarray], gender: str = "neutral") -> dict[s
     for layout in ("smplh", "smpl", "smplx"):  # SMPL-X last: its presence marks completion
         paths[layout] = _path(layout, gender)
         arrays = layout_arrays(body, layout)
-        if not np.array_equal(arrays["posedirs"].astype(np.float32), arrays["posedirs"]):
+        pd32 = arrays["posedirs"].astype(np.float32)
+        if not np.array_equal(pd32, arrays["posedirs"]):
             raise ValueError("posedirs do not fit float32 exactly; the cache stores them so")
-        arrays["posedirs"] = arrays["posedirs"].astype(np.float32)
+        arrays["posedirs"] = pd32
         arrays["cache_format"] = np.array(CACHE_FORMAT)
         _write_atomic(paths[layout], arrays)
     return paths
